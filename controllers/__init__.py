@@ -1,0 +1,1 @@
+"""Control laws (pure) and the loops that bind them to devices."""

@@ -1,0 +1,1 @@
+"""State estimation: depth visual gyroscope, plane extraction, UKF navigation filter, ICP odometry."""

@@ -1,0 +1,26 @@
+"""depthservo hardware abstraction layer: value types, device interfaces, safety, kinematics,
+rig configuration and the backend registry. Nothing here imports a backend."""
+
+from hal.clock import Clock, SimClock, WallClock
+from hal.errors import (
+    CommandRejected,
+    ConfigError,
+    DepthServoError,
+    DeviceError,
+    DeviceFault,
+    DeviceLost,
+    DeviceTimeout,
+    EStopActive,
+    LifecycleError,
+    ProtocolError,
+    UnknownBackendError,
+    ValidationError,
+)
+from hal.types import CameraIntrinsics, DepthFrame, Frame, ImuSample, JointState, Pose, Twist, WheelOdometry
+
+__all__ = [
+    "CameraIntrinsics", "Clock", "CommandRejected", "ConfigError", "DepthFrame", "DepthServoError",
+    "DeviceError", "DeviceFault", "DeviceLost", "DeviceTimeout", "EStopActive", "Frame", "ImuSample",
+    "JointState", "LifecycleError", "Pose", "ProtocolError", "SimClock", "Twist",
+    "UnknownBackendError", "ValidationError", "WallClock", "WheelOdometry",
+]

@@ -1,0 +1,3 @@
+"""Backend catalogue: name -> "module:Class", imported only when a rig names it."""
+
+BACKENDS: dict[str, str] = {}

@@ -1,0 +1,171 @@
+"""Safety layer, applied once at the interface for every backend.
+
+- Commands must be finite and of the right shape, otherwise :class:`CommandRejected` and the
+  device is held still.
+- Velocity limits scale a command vector by **one** factor so that its direction is kept:
+  ``v' = v * min(1, v_max / |v|)`` for a Cartesian twist (linear and angular parts share the
+  factor), ``qd' = qd * min_i(1, qd_max_i / |qd_i|)`` for joints.
+- Joint position limits: a joint may not move further past its limit than it can brake from.
+- Acceleration limits: the change of command per control period is limited, again by one factor.
+- A watchdog stops a velocity-commanded device when no command arrives within its timeout.
+- A latched emergency stop that only an explicit reset clears.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hal.clock import Clock
+from hal.errors import CommandRejected
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_WATCHDOG_TIMEOUT_S = 0.1
+
+
+def validated_command(device: str, what: str, value: object, size: int) -> FloatArray:
+    """Return ``value`` as a float64 vector of ``size`` or raise :class:`CommandRejected`."""
+    try:
+        vec = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CommandRejected(device, f"{what}: not numeric: {value!r}") from None
+    if vec.shape != (size,):
+        raise CommandRejected(device, f"{what}: shape {vec.shape}, expected ({size},)")
+    if not np.all(np.isfinite(vec)):
+        raise CommandRejected(device, f"{what}: contains NaN or infinity; device held still")
+    return vec
+
+
+def uniform_scale(values: FloatArray, maxima: FloatArray) -> float:
+    """Largest factor s <= 1 such that |s * values_i| <= maxima_i for every i."""
+    mags = np.abs(values)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = np.where(mags > maxima, maxima / np.where(mags > 0, mags, 1.0), 1.0)
+    return float(min(1.0, ratios.min(initial=1.0)))
+
+
+@dataclass(frozen=True)
+class CartesianLimits:
+    """Speed limits of a twist: linear (m/s) and angular (rad/s) norms."""
+
+    linear_speed: float = 0.2
+    angular_speed: float = 0.7
+
+    def scale_twist(self, twist: FloatArray) -> tuple[FloatArray, float]:
+        """Scale a 6-vector twist by one factor so that |v| <= linear and |w| <= angular."""
+        v, w = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
+        factor = 1.0
+        if v > self.linear_speed:
+            factor = min(factor, self.linear_speed / v)
+        if w > self.angular_speed:
+            factor = min(factor, self.angular_speed / w)
+        return twist * factor, factor
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint position (rad), velocity (rad/s) and acceleration (rad/s^2) limits."""
+
+    q_min: FloatArray
+    q_max: FloatArray
+    qd_max: FloatArray
+    qdd_max: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("q_min", "q_max", "qd_max"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+        if self.qdd_max is not None:
+            object.__setattr__(self, "qdd_max", np.asarray(self.qdd_max, dtype=np.float64))
+        n = self.q_min.shape
+        if self.q_max.shape != n or self.qd_max.shape != n:
+            raise ValueError("JointLimits: q_min, q_max and qd_max must have the same length")
+        if np.any(self.q_min >= self.q_max):
+            raise ValueError("JointLimits: every q_min must be below its q_max")
+        if np.any(self.qd_max <= 0):
+            raise ValueError("JointLimits: qd_max must be positive")
+
+    @property
+    def dof(self) -> int:
+        return int(self.q_min.shape[0])
+
+    def limit_velocity(
+        self,
+        qd: FloatArray,
+        q: FloatArray,
+        previous_qd: FloatArray | None = None,
+        dt: float | None = None,
+    ) -> tuple[FloatArray, float]:
+        """Apply speed, acceleration and position limits to a joint-velocity command.
+
+        Returns the limited command and the uniform factor applied for speed and acceleration.
+        Joints at (or about to cross) a position limit have their outward motion removed: with
+        braking deceleration a, a joint at distance d from its limit may move at most sqrt(2 a d)
+        towards it (or qd_max when no acceleration limit is set, clipped to the remaining range).
+        """
+        factor = uniform_scale(qd, self.qd_max)
+        out = qd * factor
+        if previous_qd is not None and dt is not None and dt > 0 and self.qdd_max is not None:
+            delta = out - previous_qd
+            s = uniform_scale(delta, self.qdd_max * dt)
+            if s < 1.0:
+                out = previous_qd + delta * s
+                factor *= s
+        to_max = np.maximum(self.q_max - q, 0.0)
+        to_min = np.maximum(q - self.q_min, 0.0)
+        if self.qdd_max is not None:
+            cap_up, cap_down = np.sqrt(2 * self.qdd_max * to_max), np.sqrt(2 * self.qdd_max * to_min)
+        else:
+            horizon = 0.05  # s: do not cross a limit within one typical control period
+            cap_up, cap_down = to_max / horizon, to_min / horizon
+        out = np.minimum(out, cap_up)
+        out = np.maximum(out, -cap_down)
+        return out, factor
+
+
+class Watchdog:
+    """Expires when no ``kick()`` arrived within ``timeout`` seconds of the clock."""
+
+    def __init__(self, clock: Clock, timeout: float = DEFAULT_WATCHDOG_TIMEOUT_S) -> None:
+        if timeout <= 0:
+            raise ValueError(f"Watchdog timeout must be > 0 s, got {timeout}")
+        self.clock = clock
+        self.timeout = float(timeout)
+        self._last: float | None = None
+
+    def kick(self) -> None:
+        self._last = self.clock.now()
+
+    def disarm(self) -> None:
+        self._last = None
+
+    @property
+    def armed(self) -> bool:
+        return self._last is not None
+
+    def expired(self) -> bool:
+        return self._last is not None and self.clock.now() - self._last > self.timeout
+
+
+class EStop:
+    """A latched emergency stop: once triggered it stays set until ``reset()``."""
+
+    def __init__(self) -> None:
+        self._reason: str | None = None
+
+    def trigger(self, reason: str = "e-stop") -> None:
+        if self._reason is None:
+            self._reason = reason
+
+    def reset(self) -> None:
+        self._reason = None
+
+    @property
+    def active(self) -> bool:
+        return self._reason is not None
+
+    @property
+    def reason(self) -> str | None:
+        return self._reason

@@ -1,0 +1,1 @@
+"""pybullet-backed fakes of the seed robots and sensors, and simulated protocol peers."""

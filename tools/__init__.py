@@ -1,0 +1,1 @@
+"""The depthservo command line, benchmarks, record and replay."""

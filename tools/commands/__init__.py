@@ -1,0 +1,1 @@
+"""Sub-commands of the depthservo command line, one module each."""

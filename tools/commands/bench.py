@@ -1,0 +1,28 @@
+"""``depthservo bench TARGET [--json]``: run a benchmark; with --json the last line is one JSON object."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from hal.registry import import_target
+from tools.bench import TARGETS
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bench", help="run a benchmark and print its figures")
+    p.add_argument("target", choices=sorted(TARGETS), help="what to measure")
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (for smoke tests)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    bench = import_target(TARGETS[args.target])
+    result: dict[str, object] = bench(quick=args.quick)
+    for key, value in result.items():
+        shown = f"{value:.4g}" if isinstance(value, float) else value
+        print(f"{key:>32}: {shown}")
+    if args.json:
+        print(json.dumps(result))
+    return 0
