@@ -46,12 +46,14 @@ class Strict(BaseModel):
 class TransformConfig(Strict):
     """A rigid transform parent_T_child from a translation (m) and roll-pitch-yaw (deg)."""
 
-    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    translation: tuple[float, ...] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, ...] = (0.0, 0.0, 0.0)
 
     @field_validator("translation", "rpy_deg")
     @classmethod
-    def _finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+    def _three_finite(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if len(v) != 3:
+            raise ValueError(f"must be three numbers [x, y, z], got {len(v)}")
         if not all(math.isfinite(x) for x in v):
             raise ValueError("must be three finite numbers")
         return v
@@ -175,6 +177,8 @@ def _describe(err: dict[str, Any]) -> tuple[str, str]:
         return key, "required key is missing"
     if kind == "literal_error":
         return key, f"{err.get('input')!r} is not allowed ({msg.removeprefix('Input should be ')})"
+    if kind == "value_error":
+        return key, msg.removeprefix("Value error, ")
     return key, f"{msg} (got {err.get('input')!r})"
 
 

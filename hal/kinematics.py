@@ -592,8 +592,11 @@ def damped_pinv(
     if lam2 > 0.0:
         gains = s / (s * s + lam2)
     else:
-        # Plain pseudo-inverse: only reached when s_min >= eps > 0, so all s are > 0.
-        gains = 1.0 / s
+        # Plain pseudo-inverse (s_min >= eps, or damping = 0): singular values below numpy's
+        # pinv cut-off max(m, n) * machine-eps * s_max are treated as zero, as np.linalg.pinv does.
+        cutoff = max(j.shape) * np.finfo(np.float64).eps * float(s[0])
+        safe = np.where(s > cutoff, s, 1.0)
+        gains = np.where(s > cutoff, 1.0 / safe, 0.0)
     return (vt.T * gains) @ u.T
 
 
@@ -624,3 +627,36 @@ def joint_velocity_for_twist(
         if ratio > 1.0:
             qd = qd / ratio
     return qd
+
+
+def inverse_kinematics(
+    chain: DHChain,
+    base_T_target: ArrayLike,
+    q0: ArrayLike,
+    tolerance: float = 1e-9,
+    max_iterations: int = 500,
+) -> FloatArray:
+    """Joint positions whose flange pose is ``base_T_target``, by damped Newton steps from ``q0``.
+
+    Each iteration solves J(q) dq = log-error with :func:`damped_pinv`, where the error twist is
+    (t* - t, R log(R^T R*)) in the base frame, and clamps q to the joint limits. Raises
+    ``ValueError`` when the target is not reached within ``max_iterations`` (unreachable, or a
+    limit is in the way), naming the residual.
+    """
+    target = _as_transform(base_T_target, "inverse_kinematics: base_T_target")
+    q = chain.clamp(_as_vector(q0, chain.dof, f"inverse_kinematics ({chain.name!r}): q0"))
+    err = np.full(6, np.inf)
+    for _ in range(max_iterations):
+        current = chain.forward(q)
+        err = np.concatenate(
+            [target[:3, 3] - current[:3, 3], current[:3, :3] @ so3_log(current[:3, :3].T @ target[:3, :3])]
+        )
+        if float(err @ err) < tolerance**2:
+            return q
+        step = damped_pinv(chain.jacobian(q, "base")) @ err
+        scale = min(1.0, 0.5 / max(float(np.max(np.abs(step))), 1e-12))
+        q = chain.clamp(q + step * scale)
+    raise ValueError(
+        f"inverse_kinematics ({chain.name!r}): target not reached, residual "
+        f"{np.linalg.norm(err[:3]):.3g} m / {np.linalg.norm(err[3:]):.3g} rad"
+    )
