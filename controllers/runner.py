@@ -1,0 +1,172 @@
+"""The loop that binds a camera-frame law to a depth camera and an arm.
+
+Data flow of one iteration (DESIGN.md): ``camera.read()`` -> ``law.step(frame, reference)`` ->
+camera twist -> ``arm.set_twist`` (camera mount eVc, Jacobian, damped inverse, limits) -> backend.
+Time comes from the rig's clock: ``clock.sleep_until`` steps the simulator in lockstep, or waits
+in real time on hardware. The loop stops on convergence, on an iteration or time budget, or on a
+device error (the arm is stopped in every case), and records every step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controllers.base import LawOutput, StepStatus
+from hal.clock import Clock
+from hal.errors import DepthServoError
+from hal.interfaces import Arm, DepthCamera
+from hal.kinematics import so3_log
+from hal.types import DepthFrame, Frame, Twist
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StopCriteria:
+    """When the loop ends: convergence thresholds held for ``settle_steps`` steps, or a budget."""
+
+    max_iterations: int = 400
+    time_budget_s: float = 60.0
+    linear_velocity_m_s: float = 2e-4
+    angular_velocity_rad_s: float = 2e-3
+    settle_steps: int = 5
+
+
+@dataclass
+class StepRecord:
+    iteration: int
+    time_s: float
+    status: str
+    error_norm: float
+    twist: list[float]
+    joint_velocity: list[float]
+    translation_error_m: float = float("nan")
+    rotation_error_deg: float = float("nan")
+    translation_error_xyz_m: list[float] = field(default_factory=list)
+    rotation_error_thetau_deg: list[float] = field(default_factory=list)
+    info: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    converged: bool
+    reason: str
+    iterations: int
+    sim_time_s: float
+    wall_time_s: float
+    records: list[StepRecord]
+
+    @property
+    def last(self) -> StepRecord | None:
+        return self.records[-1] if self.records else None
+
+
+#: returns the pose of the current camera in the goal camera frame, c*_T_c (4x4), from ground truth
+PoseErrorFn = Callable[[], np.ndarray]
+StepCallback = Callable[[StepRecord, LawOutput, DepthFrame], None]
+
+
+def _scalar_info(info: dict[str, Any]) -> dict[str, float]:
+    return {k: float(v) for k, v in info.items() if isinstance(v, (int, float, np.floating, bool))}
+
+
+class CameraArmServo:
+    """Run a camera-frame law against a camera on an arm until it converges or a budget runs out."""
+
+    def __init__(
+        self,
+        law: Any,
+        camera: DepthCamera,
+        arm: Arm,
+        clock: Clock,
+        period_s: float | None = None,
+        criteria: StopCriteria | None = None,
+        pose_error: PoseErrorFn | None = None,
+        on_step: StepCallback | None = None,
+    ) -> None:
+        self.law = law
+        self.camera = camera
+        self.arm = arm
+        self.clock = clock
+        self.period_s = period_s if period_s is not None else 1.0 / camera.rate_hz
+        self.criteria = criteria or StopCriteria()
+        self.pose_error = pose_error
+        self.on_step = on_step
+
+    def _command(self, out: LawOutput) -> np.ndarray:
+        twist = out.twist if out.twist is not None else Twist.zero(Frame.CAMERA)
+        if not out.moving or not np.all(np.isfinite(twist.vector)):
+            self.arm.stop()
+            return np.zeros(self.arm.limits.dof)
+        return self.arm.set_twist(twist)
+
+    def run(self, reference: Any) -> RunResult:
+        crit = self.criteria
+        records: list[StepRecord] = []
+        wall0, t0 = time.perf_counter(), self.clock.now()
+        settled, reason, converged = 0, "max_iterations", False
+        t_next = t0
+        try:
+            for it in range(crit.max_iterations):
+                frame = self.camera.read(timeout=1.0)
+                out = self.law.step(frame, reference)
+                qd = self._command(out)
+                v = out.twist.vector if out.twist is not None else np.zeros(6)
+                rec = StepRecord(
+                    iteration=it,
+                    time_s=self.clock.now() - t0,
+                    status=out.status.value,
+                    error_norm=float(out.error_norm),
+                    twist=v.tolist(),
+                    joint_velocity=np.asarray(qd).tolist(),
+                    info=_scalar_info(out.info),
+                )
+                if self.pose_error is not None:
+                    goal_T_cur = self.pose_error()
+                    t_err = goal_T_cur[:3, 3]
+                    thetau = so3_log(goal_T_cur[:3, :3])
+                    rec.translation_error_xyz_m = t_err.tolist()
+                    rec.rotation_error_thetau_deg = np.degrees(thetau).tolist()
+                    rec.translation_error_m = float(np.linalg.norm(t_err))
+                    rec.rotation_error_deg = math.degrees(float(np.linalg.norm(thetau)))
+                records.append(rec)
+                if self.on_step is not None:
+                    self.on_step(rec, out, frame)
+                slow = (
+                    np.linalg.norm(v[:3]) < crit.linear_velocity_m_s
+                    and np.linalg.norm(v[3:]) < crit.angular_velocity_rad_s
+                )
+                if out.status in (StepStatus.OK, StepStatus.CONVERGED) and (
+                    slow or out.status == StepStatus.CONVERGED
+                ):
+                    settled += 1
+                else:
+                    settled = 0
+                if settled >= crit.settle_steps:
+                    converged, reason = True, "converged"
+                    break
+                if self.clock.now() - t0 >= crit.time_budget_s:
+                    reason = "time_budget"
+                    break
+                t_next += self.period_s
+                self.clock.sleep_until(t_next)
+        except DepthServoError as exc:
+            reason = f"device error: {exc}"
+            log.error("servo loop stopped: %s", exc)
+        finally:
+            self.arm.stop()
+        return RunResult(
+            converged=converged,
+            reason=reason,
+            iterations=len(records),
+            sim_time_s=self.clock.now() - t0,
+            wall_time_s=time.perf_counter() - wall0,
+            records=records,
+        )

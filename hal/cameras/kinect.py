@@ -1,0 +1,216 @@
+"""``kinect.freenect``: a Kinect v1 through libfreenect's Python bindings (module ``freenect``).
+
+Depth arrives as raw 11-bit disparity (``freenect.sync_get_depth(index, DEPTH_11BIT)`` returns a
+uint16 480x640 array and a device time stamp, or ``None``). It is turned into metres with the
+OpenKinect calibration (../shared/REFERENCE.md, "Kinect v1")::
+
+    z = 1 / (raw * -0.0030711016 + 3.3309495161)        (reciprocal, the default)
+    z = 0.1236 * tan(raw / 2842.5 + 1.1863)             (tangent, optional)
+
+raw = 2047 means "no measurement" and raw > 1023 is ignored (both give 0). 320x240 is the
+640x480 image sampled every second row and column (raw values, no averaging); the intrinsics are
+scaled with it (fx = fy = 525, cx = 319.5, cy = 239.5 at 640x480 by default). Colour comes from
+``sync_get_video(index, VIDEO_RGB)`` (uint8 480x640x3 RGB).
+
+A background thread (:class:`hal.cameras.grabber.FrameGrabber`) does the blocking calls, so
+``read(timeout)`` never waits longer than ``timeout`` (default ``read_timeout_s``) and raises
+:class:`hal.errors.DeviceTimeout` when the newest frame is older than ``stale_after_s``.
+Malformed arrays from the bindings are counted (``bad_frames``) and dropped.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
+
+from hal.cameras.grabber import FrameGrabber
+from hal.clock import Clock
+from hal.errors import MissingDependencyError
+from hal.interfaces import DepthCamera
+from hal.types import CameraIntrinsics, DepthFrame
+
+log = logging.getLogger(__name__)
+
+RAW_NO_MEASUREMENT = 2047
+RAW_MAX_VALID = 1023
+NATIVE_WIDTH, NATIVE_HEIGHT = 640, 480
+
+# libfreenect's format enums (freenect_depth_format / freenect_video_format): used only when the
+# bindings do not expose the constants themselves.
+_DEPTH_11BIT, _DEPTH_MM, _VIDEO_RGB = 0, 5, 0
+
+INSTALL_HINT = (
+    "the kinect.freenect backend needs libfreenect's Python bindings (module 'freenect'). Install "
+    "libfreenect (Debian/Ubuntu: apt install libfreenect-dev) and its Python wrapper: build "
+    "libfreenect from source with `cmake -DBUILD_PYTHON3=ON` (the wrapper in wrappers/python), or "
+    "`pip install freenect`, which compiles the same wrapper against the installed libfreenect; "
+    "then check with `python -c 'import freenect'`"
+)
+
+
+def disparity_lut(model: Literal["reciprocal", "tangent"] = "reciprocal") -> NDArray[np.float32]:
+    """Metres for every raw value 0..2047 (0 for 2047 and for raw > 1023)."""
+    raw = np.arange(2048, dtype=np.float64)
+    if model == "reciprocal":
+        with np.errstate(divide="ignore"):
+            z = 1.0 / (raw * -0.0030711016 + 3.3309495161)
+    elif model == "tangent":
+        z = 0.1236 * np.tan(raw / 2842.5 + 1.1863)
+    else:
+        raise ValueError(f"unknown disparity model {model!r} (reciprocal, tangent)")
+    z[RAW_MAX_VALID + 1 :] = 0.0
+    z[~np.isfinite(z) | (z < 0)] = 0.0
+    return z.astype(np.float32)
+
+
+_LUTS = {m: disparity_lut(m) for m in ("reciprocal", "tangent")}  # type: ignore[arg-type]
+
+
+def raw_to_metres(
+    raw: NDArray[np.integer[Any]], model: Literal["reciprocal", "tangent"] = "reciprocal"
+) -> NDArray[np.float32]:
+    """Raw 11-bit disparity -> float32 metres, 0 where there is no measurement (see module doc)."""
+    r = np.asarray(raw)
+    lut = _LUTS[model]
+    out = lut[np.clip(r, 0, 2047).astype(np.intp)]
+    return np.where((r >= 0) & (r <= RAW_MAX_VALID), out, np.float32(0.0)).astype(np.float32)
+
+
+def load_freenect() -> Any:
+    """Import the ``freenect`` bindings or raise :class:`MissingDependencyError` saying how to install."""
+    try:
+        return importlib.import_module("freenect")
+    except ImportError as exc:
+        raise MissingDependencyError(f"{INSTALL_HINT} (import failed: {exc})") from None
+
+
+class KinectParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    index: int = Field(0, ge=0, description="libfreenect device index")
+    resolution: Literal["640x480", "320x240"] = Field(
+        "640x480", description="640x480, or 320x240 sampled every second pixel"
+    )
+    depth_format: Literal["11bit", "mm"] = Field(
+        "11bit", description="raw 11-bit disparity converted here, or libfreenect's DEPTH_MM (registered mm)"
+    )
+    disparity_model: Literal["reciprocal", "tangent"] = Field(
+        "reciprocal", description="raw-to-metres formula (REFERENCE.md, Kinect v1)"
+    )
+    color: bool = Field(True, description="also grab the RGB image")
+    fx: PositiveFloat = Field(525.0, description="focal length x at 640x480 (px)")
+    fy: PositiveFloat = Field(525.0, description="focal length y at 640x480 (px)")
+    cx: float = Field(319.5, description="principal point x at 640x480 (px)")
+    cy: float = Field(239.5, description="principal point y at 640x480 (px)")
+    distortion: tuple[float, ...] = Field((), description="distortion coefficients")
+    min_depth_m: float = Field(0.0, ge=0.0, description="depths below this become 0 (no measurement)")
+    max_depth_m: PositiveFloat = Field(10.0, description="depths above this become 0 (no measurement)")
+    read_timeout_s: PositiveFloat = Field(0.1, description="longest time read() waits for a fresh frame")
+    stale_after_s: PositiveFloat = Field(0.25, description="a frame older than this is stale")
+    rate_hz: PositiveFloat = Field(30.0, description="nominal frame rate")
+    frame_id: str = Field("camera", description="frame id of the frames")
+
+
+class KinectCamera(DepthCamera):
+    """Kinect v1 via libfreenect: raw 11-bit disparity -> metres, colour, background reader."""
+
+    Params: ClassVar[type[KinectParams]] = KinectParams
+
+    def __init__(
+        self, name: str, params: KinectParams | None = None, clock: Clock | None = None, bindings: Any = None
+    ) -> None:
+        super().__init__(name, clock)
+        self.params = params or KinectParams()
+        self.freenect = bindings if bindings is not None else load_freenect()
+        native = CameraIntrinsics(
+            self.params.fx, self.params.fy, self.params.cx, self.params.cy,
+            NATIVE_WIDTH, NATIVE_HEIGHT, tuple(self.params.distortion),
+        )
+        self._step = 2 if self.params.resolution == "320x240" else 1
+        self._intrinsics = native if self._step == 1 else native.scaled(320, 240)
+        self._depth_format = (
+            getattr(self.freenect, "DEPTH_MM", _DEPTH_MM)
+            if self.params.depth_format == "mm"
+            else getattr(self.freenect, "DEPTH_11BIT", _DEPTH_11BIT)
+        )
+        self._video_format = getattr(self.freenect, "VIDEO_RGB", _VIDEO_RGB)
+        self._sequence = 0
+        self._last_device_stamp: object = None
+        self._grabber = FrameGrabber(name, self._grab, self.clock, self.count)
+
+    @classmethod
+    def build(cls, name: str, params: KinectParams, ctx: Any) -> KinectCamera:
+        return cls(name, params, ctx.clock)
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    @property
+    def rate_hz(self) -> float:
+        return self.params.rate_hz
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def _activate(self) -> None:
+        self._grabber.start()
+
+    def _deactivate(self) -> None:
+        self._grabber.stop()
+        stop = getattr(self.freenect, "sync_stop", None)
+        if callable(stop):
+            stop()
+
+    # -- conversion --------------------------------------------------------------------------
+    def depth_from_raw(self, raw: NDArray[np.integer[Any]]) -> NDArray[np.float32]:
+        """A native 480x640 raw depth array -> metres at the configured resolution."""
+        r = raw[:: self._step, :: self._step]
+        if self.params.depth_format == "mm":
+            z = r.astype(np.float32) / np.float32(1000.0)
+        else:
+            z = raw_to_metres(r, self.params.disparity_model)
+        bad = (z < self.params.min_depth_m) | (z > self.params.max_depth_m)
+        return np.where(bad, np.float32(0.0), z).astype(np.float32)
+
+    def _grab(self) -> DepthFrame | None:
+        got = self.freenect.sync_get_depth(self.params.index, self._depth_format)
+        if got is None:
+            return None
+        raw, device_stamp = got
+        shape_ok = isinstance(raw, np.ndarray) and raw.shape == (NATIVE_HEIGHT, NATIVE_WIDTH)
+        if not shape_ok or raw.dtype.kind not in "ui":
+            self.count("bad_frames")
+            log.debug("%s: dropped a depth array of %s", self.name, getattr(raw, "shape", type(raw)))
+            return None
+        if device_stamp is not None and device_stamp == self._last_device_stamp:
+            self.count("duplicate_frames")
+            return None
+        self._last_device_stamp = device_stamp
+        color = self._grab_color() if self.params.color else None
+        self._sequence += 1
+        return DepthFrame(
+            depth=self.depth_from_raw(raw),
+            intrinsics=self._intrinsics,
+            timestamp=self.clock.now(),
+            frame_id=self.params.frame_id,
+            sequence=self._sequence,
+            color=color,
+        )
+
+    def _grab_color(self) -> NDArray[np.uint8] | None:
+        got = self.freenect.sync_get_video(self.params.index, self._video_format)
+        if got is None:
+            self.count("color_failures")
+            return None
+        rgb = got[0]
+        if not isinstance(rgb, np.ndarray) or rgb.shape != (NATIVE_HEIGHT, NATIVE_WIDTH, 3):
+            self.count("bad_color_frames")
+            return None
+        return np.ascontiguousarray(rgb[:: self._step, :: self._step].astype(np.uint8, copy=False))
+
+    def _read_frame(self, timeout: float | None) -> DepthFrame:
+        t = self.params.read_timeout_s if timeout is None else timeout
+        return self._grabber.newest(t, self.params.stale_after_s)
