@@ -1,3 +1,9 @@
-"""Controller catalogue: type name -> "module:Class", imported only when a rig names it."""
+"""Controller catalogue: type name -> "module:App", imported only when a rig names it.
 
-CONTROLLERS: dict[str, str] = {}
+An app has ``roles`` (role -> device kind), ``Params`` (pydantic), ``add_arguments(parser)`` and
+``main(rig_path, args)``; the laws they run live in this package and are pure.
+"""
+
+CONTROLLERS: dict[str, str] = {
+    "dense_depth": "tools.apps.dense_depth:DenseDepthApp",
+}

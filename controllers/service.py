@@ -1,0 +1,444 @@
+"""Controllers as services over Zenoh: start, stop, re-target and query a running control loop.
+
+:class:`ControllerService` wraps any loop body ``step_fn(reference)`` (one iteration: read the
+sensors, run the pure law, command the devices) into a service that other programs drive::
+
+    ns/ctl/<name>/cmd/start      query: start stepping (``on_start`` runs first)
+    ns/ctl/<name>/cmd/stop       query: stop stepping (``on_stop`` runs: stop the devices)
+    ns/ctl/<name>/cmd/retarget   query: new reference (JSON, or a depth frame) -> ``decode_reference``
+    ns/ctl/<name>/info           query: the current status (state, step count, last step status)
+    ns/ctl/<name>/status         published after every step and every state change (JSON)
+    ns/ctl/<name>/alive          liveliness token
+
+A runner uses it like this (``depthservo run`` with ``transport: {type: zenoh}``)::
+
+    def step(reference):                       # one loop iteration, returns a LawOutput
+        frame = camera.read(timeout=1.0)
+        out = law.step(frame, reference)
+        arm.set_twist(out.twist) if out.moving else arm.stop()
+        return out
+
+    with ControllerService(rig.config.transport, ns, "servo", step,
+                           reference=initial_reference, on_stop=arm.stop,
+                           decode_reference=my_decoder, autostart=True) as service:
+        service.spin()                         # until SIGINT / service.shutdown()
+
+Failures: a step raising :class:`hal.errors.DeviceLost` or :class:`hal.errors.DeviceTimeout` puts
+the service in ``holding`` (``on_stop`` runs, the status says why) and the step is retried every
+``retry_s`` until the device is back, then the service carries on by itself; any other error puts
+it in ``failed`` until the next ``start``. A step may return ``StepReport(done=True)`` (or a
+LawOutput whose status is ``converged`` when ``stop_on_converged``) to finish the run.
+
+:class:`ControllerClient` is the other side: start/stop/retarget/status and a status subscriber.
+When the rig restricts command publishers (``transport.access_control.command_publishers``) every
+query must be signed (the client signs with the rig's ``auth`` user) and the service refuses,
+counts and logs the others, as devices do (:mod:`hal.transport.security`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from controllers.base import LawOutput, StepStatus
+from hal.clock import Clock, WallClock
+from hal.config import TransportConfig
+from hal.errors import DepthServoError, DeviceLost, DeviceTimeout, ProtocolError
+from hal.transport import wire
+from hal.transport.security import AccessDenied, Signer, Verifier
+from hal.transport.session import ControllerKeys, open_session, signer_for, verifier_for
+from hal.transport.wire import Kind, Role
+from hal.types import DepthFrame
+
+log = logging.getLogger(__name__)
+
+VERBS = ("start", "stop", "retarget")
+
+
+class ServiceState(StrEnum):
+    STOPPED = "stopped"
+    RUNNING = "running"
+    HOLDING = "holding"
+    FAILED = "failed"
+    FINISHED = "finished"
+
+
+@dataclass
+class StepReport:
+    """What a step returns when it is not a :class:`LawOutput`: a status, an error, scalars."""
+
+    status: str = StepStatus.OK.value
+    error_norm: float = float("nan")
+    info: dict[str, float] = field(default_factory=dict)
+    done: bool = False
+
+
+@dataclass(frozen=True)
+class RetargetRequest:
+    """A decoded ``retarget`` payload: a JSON value, or a depth frame (e.g. a desired depth map)."""
+
+    json: Any = None
+    frame: DepthFrame | None = None
+
+
+StepFn = Callable[[Any], LawOutput | StepReport | Mapping[str, Any] | None]
+
+
+def _default_decode(request: RetargetRequest) -> Any:
+    return request.frame if request.frame is not None else request.json
+
+
+def _report(result: LawOutput | StepReport | Mapping[str, Any] | None) -> StepReport:
+    if result is None:
+        return StepReport()
+    if isinstance(result, StepReport):
+        return result
+    if isinstance(result, LawOutput):
+        info = {k: float(v) for k, v in result.info.items() if isinstance(v, (int, float, np.floating, bool))}
+        return StepReport(result.status.value, float(result.error_norm), info)
+    if isinstance(result, Mapping):
+        return StepReport(str(result.get("status", "ok")), float(result.get("error_norm", math.nan)),
+                          dict(result.get("info", {})), bool(result.get("done", False)))
+    raise TypeError(f"step_fn returned {type(result).__name__}; expected LawOutput, StepReport or a mapping")
+
+
+class ControllerService:
+    """Run ``step_fn`` as a Zenoh service (see the module doc)."""
+
+    def __init__(
+        self,
+        session_config: zenoh.Session | zenoh.Config | TransportConfig,
+        namespace: str,
+        name: str,
+        step_fn: StepFn,
+        *,
+        reference: Any = None,
+        decode_reference: Callable[[RetargetRequest], Any] | None = None,
+        on_start: Callable[[], None] | None = None,
+        on_stop: Callable[[], None] | None = None,
+        period_s: float | None = None,
+        clock: Clock | None = None,
+        autostart: bool = False,
+        retry_s: float = 0.1,
+        stop_on_converged: bool = False,
+        verifier: Verifier | None = None,
+    ) -> None:
+        self.keys = ControllerKeys(namespace, name)
+        self.name = name
+        self.step_fn = step_fn
+        self.reference = reference
+        self.decode_reference = decode_reference or _default_decode
+        self.on_start = on_start
+        self.on_stop = on_stop
+        self.period_s = period_s
+        self.clock = clock or WallClock()
+        self.retry_s = retry_s
+        self.stop_on_converged = stop_on_converged
+        self.counters: Counter[str] = Counter()
+        self.state = ServiceState.STOPPED
+        self.steps = 0
+        self.last = StepReport(status="idle")
+        self.last_error: str | None = None
+        self._shutdown = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._own_session = not isinstance(session_config, zenoh.Session)
+        if isinstance(session_config, zenoh.Session):
+            self.session = session_config
+        elif isinstance(session_config, TransportConfig):
+            self.session = open_session(session_config)
+            verifier = verifier if verifier is not None else verifier_for(session_config)
+        else:
+            self.session = zenoh.open(session_config)
+        self.verifier = verifier
+        self._wall = WallClock()
+        self._status_pub = self.session.declare_publisher(
+            self.keys.status, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH
+        )
+        self._queryables = [self.session.declare_queryable(self.keys.cmd(v)) for v in VERBS]
+        self._queryables.append(self.session.declare_queryable(self.keys.info))
+        self._token = self.session.liveliness().declare_token(self.keys.alive)
+        self._seq = 0
+        if autostart:
+            self.start()
+
+    # -- local control (also what the queries do) ------------------------------------------------
+    def start(self) -> None:
+        if self.on_start is not None:
+            self.on_start()
+        self.state = ServiceState.RUNNING
+        self.last_error = None
+        self._next_t: float | None = None
+        self._publish_status()
+        self._wake.set()
+        log.info("controller %s started", self.name)
+
+    def stop(self) -> None:
+        self._halt()
+        self.state = ServiceState.STOPPED
+        self._publish_status()
+        log.info("controller %s stopped", self.name)
+
+    def retarget(self, reference: Any) -> None:
+        self.reference = reference
+        self.counters["retargets"] += 1
+        self._publish_status()
+
+    def status(self) -> dict[str, Any]:
+        last = self.last
+        return {
+            "name": self.name,
+            "state": self.state.value,
+            "steps": self.steps,
+            "status": last.status,
+            "error_norm": wire.finite_or_none(last.error_norm),
+            "info": {k: wire.finite_or_none(v) for k, v in last.info.items()},
+            "last_error": self.last_error,
+            "counters": dict(self.counters),
+            "time": time.time(),
+        }
+
+    def _halt(self) -> None:
+        if self.on_stop is not None:
+            try:
+                self.on_stop()
+            except DepthServoError as exc:
+                log.warning("controller %s: on_stop failed: %s", self.name, exc)
+
+    # -- the loop ------------------------------------------------------------------------------
+    def spin(self, stop: threading.Event | None = None, duration: float | None = None,
+             max_steps: int | None = None) -> None:
+        """Serve queries and step while running, until ``shutdown()``/``stop`` or a budget ends."""
+        t_end = None if duration is None else self._wall.now() + duration
+        steps0 = self.steps
+        while not self._shutdown.is_set() and not (stop is not None and stop.is_set()):
+            self.handle_queries()
+            if t_end is not None and self._wall.now() >= t_end:
+                break
+            if max_steps is not None and self.steps - steps0 >= max_steps:
+                break
+            if self.state in (ServiceState.RUNNING, ServiceState.HOLDING):
+                self.step_once()
+            else:
+                self._wake.wait(0.01)  # idle: poll the queryables at 100 Hz
+                self._wake.clear()
+
+    def step_once(self) -> None:
+        """One iteration: step, publish the status, handle failures (see the module doc)."""
+        try:
+            report = _report(self.step_fn(self.reference))
+        except (DeviceLost, DeviceTimeout) as exc:
+            self.counters["device_lost" if isinstance(exc, DeviceLost) else "device_timeouts"] += 1
+            if self.state != ServiceState.HOLDING:
+                log.warning("controller %s holding: %s", self.name, exc)
+            self.state = ServiceState.HOLDING
+            self.last_error = str(exc)
+            self.last = StepReport(status="device_lost" if isinstance(exc, DeviceLost) else "device_timeout")
+            self._halt()
+            self._publish_status()
+            self._shutdown.wait(self.retry_s)
+            return
+        except Exception as exc:
+            log.exception("controller %s failed", self.name)
+            self.counters["failures"] += 1
+            self.state = ServiceState.FAILED
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            self.last = StepReport(status="error")
+            self._halt()
+            self._publish_status()
+            return
+        if self.state == ServiceState.HOLDING:
+            log.info("controller %s resumed", self.name)
+        self.state = ServiceState.RUNNING
+        self.steps += 1
+        self.last = report
+        if report.done or (self.stop_on_converged and report.status == StepStatus.CONVERGED.value):
+            self._halt()
+            self.state = ServiceState.FINISHED
+        self._publish_status()
+        if self.period_s is not None:
+            now = self.clock.now()
+            self._next_t = now + self.period_s if self._next_t is None else self._next_t + self.period_s
+            if self._next_t < now:
+                self._next_t = now
+            self.clock.sleep_until(self._next_t)
+
+    def _publish_status(self) -> None:
+        self._seq += 1
+        try:
+            self._status_pub.put(bytes(wire.encode_json(self.status(), stamp=time.time(), sequence=self._seq)))
+        except Exception as exc:  # a closing session
+            log.debug("status publish failed: %s", exc)
+
+    # -- queries -------------------------------------------------------------------------------
+    def handle_queries(self) -> None:
+        for qbl in self._queryables:
+            while True:
+                query = qbl.try_recv()
+                if query is None:
+                    break
+                with query:
+                    self._answer(query, str(qbl.key_expr))
+
+    def _answer(self, query: zenoh.Query, key: str) -> None:
+        try:
+            if key == self.keys.info:
+                reply = self.status()
+            else:
+                verb = key.rsplit("/", 1)[-1]
+                msg = self._checked(query, key)
+                if verb == "start":
+                    self.start()
+                elif verb == "stop":
+                    self.stop()
+                else:
+                    self.retarget(self.decode_reference(_retarget_request(msg)))
+                reply = {"ok": True, **self.status()}
+            query.reply(key, bytes(wire.encode_json(reply)))
+        except (DepthServoError, ValueError, TypeError) as exc:
+            query.reply_err(bytes(wire.encode_json({"error": str(exc), "type": type(exc).__name__})))
+
+    def _reject(self, counter: str, reason: str) -> None:
+        self.counters[counter] += 1
+        log.warning("controller %s: %s: %s", self.name, counter.replace("_", " "), reason)
+
+    def _checked(self, query: zenoh.Query, key: str) -> wire.Message | None:
+        """Decode (and authenticate) a command query; None when it has no payload and needs none."""
+        if str(query.key_expr) != key:
+            self._reject("bad_commands", f"query on {query.key_expr} must name {key} exactly")
+            raise AccessDenied(self.name, "command queries must name the key exactly")
+        payload = query.payload
+        if payload is None:
+            if self.verifier is not None:
+                self._reject("unauthorized_commands", f"unsigned {key}")
+                raise AccessDenied(self.name, "this service requires signed commands")
+            return None
+        try:
+            msg = wire.decode(payload.to_bytes(), source=self.name)
+        except ProtocolError as exc:
+            self._reject("bad_commands", str(exc))
+            raise
+        if self.verifier is not None:
+            try:
+                self.verifier.verify(msg, key, self.name)
+            except AccessDenied as exc:
+                self._reject("unauthorized_commands", str(exc))
+                raise
+        return msg
+
+    # -- lifetime ------------------------------------------------------------------------------
+    def run_in_thread(self) -> threading.Thread:
+        """``spin()`` in a background thread (stopped by :meth:`shutdown`)."""
+        self._thread = threading.Thread(target=self.spin, name=f"controller-{self.name}", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def shutdown(self) -> None:
+        self._shutdown.set()
+        self._wake.set()
+
+    def close(self) -> None:
+        self.shutdown()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(2.0)
+        if self.state in (ServiceState.RUNNING, ServiceState.HOLDING):
+            self._halt()
+            self.state = ServiceState.STOPPED
+            self._publish_status()
+        for obj in [self._token, self._status_pub, *self._queryables]:
+            try:
+                obj.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        if self._own_session:
+            self.session.close()
+
+    def __enter__(self) -> ControllerService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _retarget_request(msg: wire.Message | None) -> RetargetRequest:
+    if msg is None:
+        raise ProtocolError("controller", "retarget needs a payload (a JSON reference or a depth frame)")
+    if msg.kind == Kind.JSON:
+        return RetargetRequest(json=wire.decode_json(msg))
+    if msg.kind == Kind.DEPTH_FRAME:
+        copy = wire.Message(msg.kind, {r: a.copy() for r, a in msg.arrays.items()}, msg.stamp, msg.frame_id,
+                            msg.sequence)
+        return RetargetRequest(frame=wire.decode_depth_frame(copy))
+    raise ProtocolError("controller", f"retarget takes JSON or a depth frame, not {msg.kind.name}")
+
+
+class ControllerClient:
+    """Drive a :class:`ControllerService` from another program."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, name: str, *, signer: Signer | None = None,
+                 timeout_s: float = 2.0) -> None:
+        self.session = session
+        self.keys = ControllerKeys(namespace, name)
+        self.signer = signer
+        self.timeout_s = timeout_s
+        self._seq = 0
+
+    @classmethod
+    def for_transport(cls, session: zenoh.Session, transport: TransportConfig, name: str) -> ControllerClient:
+        return cls(session, transport.namespace, name, signer=signer_for(transport))
+
+    def _payload(self, message: bytearray, key: str) -> bytes:
+        self._seq += 1
+        message[8:16] = self._seq.to_bytes(8, "little")  # header sequence field
+        return bytes(self.signer.sign(message, key) if self.signer is not None else message)
+
+    def _call(self, verb: str, message: bytearray | None = None) -> dict[str, Any]:
+        key = self.keys.cmd(verb) if verb in VERBS else self.keys.info
+        if message is None and verb in VERBS:
+            message = wire.encode(Kind.LIFECYCLE, {Role.TEXT: np.frombuffer(verb.encode(), np.uint8)},
+                                  stamp=time.time())
+        payload = self._payload(message, key) if message is not None else None
+        for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
+            if reply.ok is not None:
+                return dict(wire.decode_json(wire.decode(reply.ok.payload.to_bytes())))
+            err = wire.decode_json(wire.decode(reply.err.payload.to_bytes())) if reply.err is not None else {}
+            raise DepthServoError(f"controller {self.keys.name}: {verb} refused: {err.get('error', err)}")
+        raise DeviceTimeout(f"controller {self.keys.name}", f"no reply to {verb} within {self.timeout_s} s")
+
+    def start(self) -> dict[str, Any]:
+        return self._call("start")
+
+    def stop(self) -> dict[str, Any]:
+        return self._call("stop")
+
+    def status(self) -> dict[str, Any]:
+        return self._call("info")
+
+    def retarget(self, reference: Any) -> dict[str, Any]:
+        """New reference: a JSON-able value, or a :class:`DepthFrame` (a desired depth map)."""
+        if isinstance(reference, DepthFrame):
+            message = wire.encode_depth_frame(reference)
+        else:
+            message = wire.encode_json(reference, stamp=time.time())
+        return self._call("retarget", message)
+
+    def subscribe_status(self, callback: Callable[[dict[str, Any]], None]) -> Any:
+        """Call ``callback(status)`` for every published status; returns the subscriber (undeclare it)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(dict(wire.decode_json(wire.decode(sample.payload.to_bytes()))))
+            except ProtocolError as exc:
+                log.warning("bad controller status: %s", exc)
+
+        return self.session.declare_subscriber(self.keys.status, on_sample)

@@ -1,0 +1,161 @@
+"""The thesis' 6-DoF arm: the WAM 4-DoF (pucks) with a PW70 pan-tilt (PowerCube) on its wrist.
+
+One :class:`~hal.interfaces.Arm` with the kinematic model ``wam4_pantilt`` (hal.robot_models: joints
+1-4 the WAM, 5-6 pan and tilt, flange = camera). Behind it, two drivers on the same or on two CAN
+buses: :class:`~hal.drivers.wam_puck.WamPuckArm` for q1..q4 and
+:class:`~hal.drivers.powercube.PowerCubePanTilt` for q5, q6. The two id spaces do not collide on a
+shared bus: the 4-DoF WAM uses ids (node << 5) | node and 0x4xx groups, the PowerCube modules
+0x060/0x0A0/0x0C0/0x0E0 + id (1..31) and 0x100.
+
+Safety is enforced once, by this composite (limits, NaN, watchdog, e-stop of hal.interfaces); the
+parts only carry the commands and their own device mechanisms (safety-module heartbeat, module
+watchdog, reply timeouts). A fault of either part is a fault of the whole arm.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from hal.clock import Clock, SimClock, WallClock
+from hal.drivers.powercube import PowerCubePanTilt
+from hal.drivers.wam_puck import WamPuckArm
+from hal.errors import DepthServoError, DeviceError
+from hal.interfaces import Arm, LifecycleState
+from hal.robot_models import wam4_pantilt
+from hal.safety import DEFAULT_WATCHDOG_TIMEOUT_S, JointLimits
+from hal.types import JointState
+
+log = logging.getLogger(__name__)
+
+
+class WamPanTiltArm(Arm):
+    """WAM 4-DoF + PW70 pan-tilt as one 6-DoF arm (WAM pucks + PowerCube modules over CAN)."""
+
+    class Params(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        wam: WamPuckArm.Params = Field(default_factory=WamPuckArm.Params, description="the WAM driver")
+        pantilt: PowerCubePanTilt.Params = Field(
+            default_factory=PowerCubePanTilt.Params, description="the pan-tilt driver"
+        )
+
+    def __init__(
+        self,
+        name: str,
+        params: WamPanTiltArm.Params | None = None,
+        clock: Clock | None = None,
+        watchdog_timeout: float = DEFAULT_WATCHDOG_TIMEOUT_S,
+    ) -> None:
+        p = params or WamPanTiltArm.Params()
+        self.wam = WamPuckArm(f"{name}.wam", p.wam)
+        self.pantilt = PowerCubePanTilt(f"{name}.pantilt", p.pantilt)
+        q_min = np.concatenate([self.wam.limits.q_min, self.pantilt.limits.q_min])
+        q_max = np.concatenate([self.wam.limits.q_max, self.pantilt.limits.q_max])
+        qd_max = np.concatenate([self.wam.limits.qd_max, self.pantilt.limits.qd_max])
+        model = wam4_pantilt(q_min=q_min, q_max=q_max, qd_max=qd_max)
+        super().__init__(
+            name,
+            model,
+            clock if clock is not None else WallClock(),
+            watchdog_timeout,
+            joint_limits=JointLimits(model.q_min, model.q_max, model.qd_max),
+        )
+        self.params = p
+        self.wam.cycle_hooks.append(self._supervise)
+        self.pantilt.cycle_hooks.append(self._supervise)
+
+    @classmethod
+    def build(cls, name: str, params: WamPanTiltArm.Params, ctx: Any) -> WamPanTiltArm:
+        if isinstance(ctx.clock, SimClock):
+            log.info("%s: CAN drivers run in wall time; the rig's simulated clock is not used", name)
+        return cls(name, params)
+
+    @property
+    def parts(self) -> tuple[WamPuckArm, PowerCubePanTilt]:
+        return (self.wam, self.pantilt)
+
+    @property
+    def fault(self) -> DeviceError | None:
+        return self.wam.fault or self.pantilt.fault
+
+    def health(self) -> Any:
+        h = super().health()
+        counters = dict(h.counters)
+        for part in self.parts:
+            for key, value in part.counters.items():
+                counters[f"{part.name.rsplit('.', 1)[-1]}.{key}"] = value
+        return type(h)(h.name, h.kind, h.state, h.last_error, counters, h.estop)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def _connect(self) -> None:
+        self.wam.connect()
+        try:
+            self.pantilt.connect()
+        except DepthServoError:
+            self.wam.close()
+            raise
+
+    def _activate(self) -> None:
+        for part in self.parts:
+            if part.state == LifecycleState.ERROR:
+                part.recover()
+        self.wam.activate()
+        try:
+            self.pantilt.activate()
+        except DepthServoError:
+            self.wam.deactivate()
+            raise
+
+    def _deactivate(self) -> None:
+        super()._deactivate()
+        for part in self.parts:
+            try:
+                part.deactivate()
+            except DepthServoError as exc:
+                log.warning("%s: deactivating %s: %s", self.name, part.name, exc)
+
+    def _close(self) -> None:
+        for part in self.parts:
+            part.close()
+
+    # -- interface hooks -------------------------------------------------------------------
+    def _read_joint_state(self) -> JointState:
+        fault = self.fault
+        if fault is not None:
+            if self.state == LifecycleState.ACTIVE:
+                self.fail(fault)
+            raise fault
+        a = self.wam._read_joint_state()
+        b = self.pantilt._read_joint_state()
+        return JointState(
+            np.concatenate([a.position, b.position]),
+            np.concatenate([a.velocity, b.velocity]),
+            min(a.timestamp, b.timestamp),
+            names=(*a.names, *b.names),
+        )
+
+    def _write_joint_velocity(self, qd: np.ndarray) -> None:
+        self.wam._write_joint_velocity(qd[:4])
+        self.pantilt._write_joint_velocity(qd[4:])
+
+    def _supervise(self) -> None:
+        """Called by both parts' I/O threads every cycle: propagate faults, run the watchdog."""
+        if self.state != LifecycleState.ACTIVE:
+            return
+        fault = self.fault
+        if fault is not None:
+            self.fail(fault)
+            if self._lock.acquire(blocking=False):
+                try:
+                    self._halt()
+                finally:
+                    self._lock.release()
+            return
+        if self._lock.acquire(blocking=False):
+            try:
+                self.poll()
+            finally:
+                self._lock.release()

@@ -1,0 +1,700 @@
+"""Remote proxies: the hal interfaces for devices that another process serves over Zenoh.
+
+A rig names ``backend: zenoh.arm`` (or ``zenoh.depth_camera``, ``zenoh.pan_tilt``,
+``zenoh.wheeled_base``, ``zenoh.imu``) instead of a local backend and nothing else changes: the
+proxy is a :class:`hal.interfaces.Arm` (or DepthCamera, ...) whose ``_read_*`` methods return the
+newest state received from the server and whose ``_write_*`` methods publish commands (priority
+REAL_TIME, express, congestion control BLOCK). Validation, limits and the local watchdog run in
+the base classes as for any backend, and again on the device side.
+
+Building a proxy asks the device for its description (the ``info`` query): kind, limits,
+intrinsics, frame rate and, for an arm, its DH model, from which ``set_twist`` resolves twists
+locally exactly as a local arm does.
+
+Loss and recovery: the server declares a liveliness token; when its process dies Zenoh reports
+the token's DELETE at once (the TCP link closes). From then on every read or command raises
+:class:`hal.errors.DeviceLost` (a blocked ``read`` wakes up) and ``health()`` reports the loss;
+``stop()`` stays safe (the device's own watchdog stops it). When the token comes back the proxy
+re-reads the description, re-activates the device if the proxy is active, and carries on by itself.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from hal.clock import Clock
+from hal.config import TransportConfig
+from hal.errors import ConfigError, DepthServoError, DeviceLost, DeviceTimeout, ProtocolError
+from hal.interfaces import (
+    Arm,
+    DepthCamera,
+    Device,
+    Health,
+    Imu,
+    LifecycleState,
+    PanTilt,
+    WheeledBase,
+)
+from hal.kinematics import DHChain, DHJoint
+from hal.robot_models import MODELS
+from hal.safety import CartesianLimits, JointLimits
+from hal.transport import wire
+from hal.transport.security import Signer
+from hal.transport.server import command_topic
+from hal.transport.session import DeviceKeys, open_session, signer_for
+from hal.transport.wire import Kind
+from hal.types import CameraIntrinsics, DepthFrame, ImuSample, JointState, WheelOdometry
+
+log = logging.getLogger(__name__)
+FloatArray = np.ndarray
+
+
+class RemoteParams(BaseModel):
+    """Where the served device is: its name, the rig namespace, endpoints, timeouts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    device: str | None = Field(None, description="name of the device on the server (default: this device's name)")
+    namespace: str | None = Field(None, description="rig namespace (default: transport.namespace of the rig)")
+    connect: list[str] | None = Field(
+        None, description="endpoints of the server, e.g. tcp/127.0.0.1:7447 (default: transport.connect)"
+    )
+    listen: list[str] | None = Field(None, description="this node's listen endpoints (default: transport.listen)")
+    connect_timeout_s: float = Field(10.0, gt=0.0, description="wait this long for the device to appear")
+    query_timeout_s: float = Field(2.0, gt=0.0, description="timeout of info / lifecycle queries")
+    frame_timeout_s: float = Field(1.0, gt=0.0, description="read() without a timeout waits this long")
+    stale_timeout_s: float = Field(0.5, gt=0.0, description="state older than this is a DeviceTimeout")
+    deactivate_on_close: bool = Field(False, description="close() also deactivates the served device")
+
+
+def session_resource(ctx: Any, transport: TransportConfig, params: RemoteParams) -> zenoh.Session:
+    """One Zenoh session per rig and endpoint set, shared by the rig's proxies."""
+    connect = params.connect if params.connect is not None else list(transport.connect)
+    listen = params.listen if params.listen is not None else list(transport.listen)
+    key = "zenoh.session:" + json.dumps([sorted(connect), sorted(listen)])
+    return ctx.resource(key, lambda: open_session(transport, listen=listen, connect=connect), _close_session)  # type: ignore[no-any-return]
+
+
+def _close_session(session: zenoh.Session) -> None:
+    try:
+        session.close()
+    except Exception as exc:
+        log.debug("closing zenoh session: %s", exc)
+
+
+def chain_from_dict(d: dict[str, Any]) -> DHChain:
+    """Rebuild the served arm's DH chain from its description (``server.chain_to_dict``)."""
+    try:
+        joints = [
+            DHJoint(j["a"], j["d"], j["alpha"], j["theta_offset"], q_min=j["q_min"], q_max=j["q_max"],
+                    qd_max=j["qd_max"])
+            for j in d["joints"]
+        ]
+        return DHChain(d["name"], joints, np.array(d["base_T_0"]), np.array(d["n_T_flange"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        name = d.get("name") if isinstance(d, dict) else None
+        if isinstance(name, str) and name in MODELS:
+            log.warning("arm model description unusable (%s); using the default %s", exc, name)
+            return MODELS[name]()
+        raise ProtocolError("zenoh", f"cannot rebuild the arm model: {exc}") from None
+
+
+class RemoteLink:
+    """The Zenoh side of one proxy: liveliness, queries, one state subscription, commands."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: DeviceKeys,
+        params: RemoteParams,
+        signer: Signer | None,
+        name: str,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.params = params
+        self.signer = signer
+        self.name = name
+        self.endpoints: list[str] = []
+        self.cond = threading.Condition()
+        self.alive = False
+        self.lost = False
+        self.lost_at: float | None = None
+        self.generation = 0
+        self._seq = 0
+        self._closed = False
+        self._subs: list[Any] = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.on_back: Callable[[], None] | None = None
+        self.on_lost: Callable[[], None] | None = None
+        self._resync = threading.Event()
+        self._liveliness = session.liveliness().declare_subscriber(keys.alive, self._on_liveliness, history=True)
+        self._thread = threading.Thread(target=self._supervise, name=f"zenoh-link-{name}", daemon=True)
+        self._thread.start()
+
+    # -- liveliness ----------------------------------------------------------------------------
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                was_alive = self.alive
+                self.alive = False
+                if was_alive or not self.lost:
+                    self.lost = True
+                    self.lost_at = time.monotonic()
+                    log.warning("%s: remote device %s lost", self.name, self.keys.base)
+                callback = self.on_lost
+            else:
+                self.alive = True
+                self.generation += 1
+                self._resync.set()
+                callback = None
+            self.cond.notify_all()
+        if callback is not None:
+            callback()
+
+    def wait_alive(self, timeout: float) -> None:
+        with self.cond:
+            if not self.cond.wait_for(lambda: self.alive, timeout):
+                raise DeviceTimeout(
+                    self.name, f"no device at {self.keys.base} within {timeout:.1f} s; is `depthservo serve` "
+                    f"running and reachable (connect endpoints {self.endpoints})?"
+                )
+
+    def _supervise(self) -> None:
+        """After the token (re)appears: run ``on_back`` (re-read info, re-activate), then clear ``lost``."""
+        while not self._closed:
+            if not self._resync.wait(0.2):
+                continue
+            self._resync.clear()
+            if self._closed:
+                return
+            with self.cond:
+                if not self.lost:
+                    continue  # first appearance: nothing to recover
+                generation = self.generation
+            while not self._closed and self.alive:
+                try:
+                    if self.on_back is not None:
+                        self.on_back()
+                except DepthServoError as exc:
+                    log.info("%s: device back but not ready yet (%s); retrying", self.name, exc)
+                    self._resync.wait(0.1)  # background retry: wall time, not simulated time
+                    continue
+                with self.cond:
+                    if self.alive and self.generation == generation:
+                        log.info("%s: remote device %s recovered", self.name, self.keys.base)
+                        self.lost = False
+                        self.lost_at = None
+                        self.cond.notify_all()
+                    else:
+                        self._resync.set()  # it went and came back meanwhile: once more
+                break
+
+    def check(self) -> None:
+        """Raise :class:`DeviceLost` while the device is gone (or coming back)."""
+        if self.lost:
+            raise DeviceLost(self.name, f"remote device {self.keys.base} is gone (its server stopped or the "
+                                        f"link closed); waiting for it to come back")
+
+    # -- queries -------------------------------------------------------------------------------
+    def query(self, what: str, payload: bytes | bytearray | None = None, key: str | None = None) -> Any:
+        key = key or self.keys.query(what)
+        timeout = self.params.query_timeout_s
+        try:
+            replies = self.session.get(key, payload=bytes(payload) if payload is not None else None,
+                                       timeout=timeout)
+            for reply in replies:
+                if reply.ok is not None:
+                    msg = wire.decode(reply.ok.payload.to_bytes(), source=self.name)
+                    return wire.decode_json(msg, self.name)
+                err_payload = reply.err.payload.to_bytes() if reply.err is not None else b""
+                try:
+                    err = wire.decode_json(wire.decode(err_payload, source=self.name), self.name)
+                    text = err.get("error", err) if isinstance(err, dict) else err
+                except ProtocolError:
+                    text = err_payload[:200]
+                raise DepthServoError(f"{self.name}: remote {what} failed: {text}")
+        except zenoh.ZError as exc:
+            raise DeviceTimeout(self.name, f"query {key} failed: {exc}") from None
+        raise DeviceTimeout(self.name, f"no reply to {key} within {timeout:.1f} s")
+
+    def lifecycle(self, transition: str) -> dict[str, Any]:
+        msg = self._signed(wire.encode(Kind.LIFECYCLE, {wire.Role.TEXT: np.frombuffer(transition.encode(), np.uint8)},
+                                       stamp=time.time(), sequence=self._next_seq()), self.keys.lifecycle)
+        reply = self.query("lifecycle", msg, key=self.keys.lifecycle)
+        return reply if isinstance(reply, dict) else {}
+
+    # -- subscriptions and commands --------------------------------------------------------------
+    def subscribe(self, topic: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        self._subs.append(self.session.declare_subscriber(self.keys.state(topic), callback))
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _signed(self, message: bytearray, key: str) -> bytearray:
+        return self.signer.sign(message, key) if self.signer is not None else message
+
+    def send(self, kind: Kind, **fields: Any) -> None:
+        topic = command_topic(kind)
+        key = self.keys.cmd(topic)
+        pub = self._pubs.get(topic)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            self._pubs[topic] = pub
+        msg = wire.command(kind, stamp=time.time(), sequence=self._next_seq(), **fields)
+        pub.put(bytes(self._signed(msg, key)))
+
+    def close(self) -> None:
+        self._closed = True
+        self._resync.set()
+        for obj in [self._liveliness, *self._subs, *self._pubs.values()]:
+            try:
+                obj.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        self._subs.clear()
+        self._pubs.clear()
+        self._thread.join(1.0)
+
+
+class _Latest:
+    """Newest raw payload of a subscription, with an arrival counter and time."""
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self.count = 0
+        self.arrived = 0.0
+
+
+class _RemoteMixin:
+    """Lifecycle and health of a proxy (used by every Remote* class)."""
+
+    Params: ClassVar[type[BaseModel]] = RemoteParams
+    link: RemoteLink
+    info: dict[str, Any]
+    name: str
+    state: LifecycleState
+    last_error: str | None
+    _closing: bool
+
+    def _init_remote(self, link: RemoteLink, info: dict[str, Any]) -> None:
+        self.link = link
+        self.info = info
+        self._closing = False
+        link.on_back = self._on_back
+        link.on_lost = self._on_lost
+
+    def _on_lost(self) -> None:
+        self.count("lost")  # type: ignore[attr-defined]
+
+    def _on_back(self) -> None:
+        info = self.link.query("info")
+        if not isinstance(info, dict) or info.get("kind") != self.kind:  # type: ignore[attr-defined]
+            raise ProtocolError(self.name, f"the device that came back is not a {self.kind}")  # type: ignore[attr-defined]
+        self.info = info
+        if self.state == LifecycleState.ACTIVE:
+            self._remote_transition("activate")
+        self.count("recovered")  # type: ignore[attr-defined]
+
+    def _remote_transition(self, transition: str) -> None:
+        reply = self.link.lifecycle(transition)
+        if not reply.get("ok"):
+            raise DepthServoError(f"{self.name}: remote {transition} failed: {reply}")
+
+    def _connect(self) -> None:
+        self.link.wait_alive(self.link.params.connect_timeout_s)
+
+    def _activate(self) -> None:
+        self.link.check()
+        self._remote_transition("activate")
+
+    def _remote_deactivate(self) -> None:
+        if self.link.alive and (not self._closing or self.link.params.deactivate_on_close):
+            try:
+                self._remote_transition("deactivate")
+            except DepthServoError as exc:
+                log.warning("%s: remote deactivate failed: %s", self.name, exc)
+
+    def _close(self) -> None:
+        self.link.close()
+
+    def close(self) -> None:
+        self._closing = True
+        super().close()  # type: ignore[misc]
+
+    def health(self) -> Health:
+        h: Health = super().health()  # type: ignore[misc]
+        if self.link.lost:
+            return Health(h.name, h.kind, LifecycleState.ERROR, f"remote device {self.link.keys.base} lost",
+                          h.counters, h.estop)
+        return h
+
+    def remote_health(self) -> dict[str, Any]:
+        """The served device's own health report (counters of rejected commands, ...)."""
+        self.link.check()
+        reply = self.link.query("health")
+        return reply if isinstance(reply, dict) else {}
+
+
+def _link_for(name: str, params: RemoteParams, ctx: Any, kind: str) -> tuple[RemoteLink, dict[str, Any]]:
+    transport: TransportConfig = ctx.rig.transport
+    session = session_resource(ctx, transport, params)
+    keys = DeviceKeys(params.namespace or transport.namespace, params.device or name)
+    link = RemoteLink(session, keys, params, signer_for(transport), name)
+    link.endpoints = list(params.connect if params.connect is not None else transport.connect)
+    try:
+        link.wait_alive(params.connect_timeout_s)
+        info = link.query("info")
+    except DepthServoError:
+        link.close()
+        raise
+    if not isinstance(info, dict) or info.get("kind") != kind:
+        link.close()
+        got = info.get("kind") if isinstance(info, dict) else info
+        raise ConfigError(ctx.source, f"devices.{name}.backend", f"{keys.base} is a {got!r}, not a {kind}")
+    if info.get("wire_version") != wire.WIRE_VERSION:
+        link.close()
+        raise ConfigError(ctx.source, f"devices.{name}", f"{keys.base} speaks wire version "
+                                                         f"{info.get('wire_version')}, this build {wire.WIRE_VERSION}")
+    return link, info
+
+
+# -- joint-state based proxies ---------------------------------------------------------------------
+class _JointStateMixin(_RemoteMixin):
+    _js: _Latest
+    _js_lock: threading.Lock
+
+    def _init_joint_state(self) -> None:
+        self._js = _Latest()
+        self._js_lock = threading.Lock()
+        self._js_value: JointState | None = None
+        self._js_decoded = -1
+        self.link.subscribe("joint_state", self._on_joint_state)
+
+    def _on_joint_state(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._js_lock:
+            self._js.payload = payload
+            self._js.count += 1
+            self._js.arrived = time.monotonic()
+
+    def _latest_joint_state(self) -> JointState:
+        self.link.check()
+        with self._js_lock:
+            payload, count, arrived = self._js.payload, self._js.count, self._js.arrived
+            if count == self._js_decoded and self._js_value is not None:
+                value: JointState | None = self._js_value
+            else:
+                value = None
+        if payload is None:
+            raise DeviceTimeout(self.name, "no joint state received yet")
+        age = time.monotonic() - arrived
+        if age > self.link.params.stale_timeout_s:
+            raise DeviceTimeout(self.name, f"joint state is {age:.2f} s old (server stalled?)")
+        if value is None:
+            try:
+                value = wire.decode_joint_state(wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE * 4,
+                                                            source=self.name), self.name)
+            except ProtocolError:
+                self.count("bad_states")  # type: ignore[attr-defined]
+                raise
+            with self._js_lock:
+                self._js_value, self._js_decoded = value, count
+        return value
+
+    def _send_stop(self) -> None:
+        if self.link.lost or not self.link.alive:
+            return  # nothing to reach; the device's own watchdog has stopped it
+        try:
+            self.link.send(Kind.STOP)
+        except Exception as exc:  # stopping never raises to the caller
+            log.warning("%s: sending stop failed: %s", self.name, exc)
+
+
+def _joint_limits(info: dict[str, Any], name: str) -> JointLimits:
+    try:
+        lim = info["limits"]
+        return JointLimits(np.array(lim["q_min"]), np.array(lim["q_max"]), np.array(lim["qd_max"]),
+                           None if lim.get("qdd_max") is None else np.array(lim["qdd_max"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ProtocolError(name, f"the device sent unusable joint limits: {exc}") from None
+
+
+class RemoteArm(_JointStateMixin, Arm):
+    """An arm served by another process (``depthservo serve``), reached over Zenoh."""
+
+    def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
+        model = chain_from_dict(info["model"])
+        cl = info.get("cartesian_limits") or {}
+        super().__init__(
+            name, model, clock, float(info.get("watchdog_timeout_s", 0.1)),
+            CartesianLimits(float(cl.get("linear_speed", 0.2)), float(cl.get("angular_speed", 0.7))),
+            _joint_limits(info, name),
+        )
+        self._init_remote(link, info)
+        self._init_joint_state()
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteArm:
+        link, info = _link_for(name, params, ctx, cls.kind)
+        return cls(name, link, info, ctx.clock)
+
+    def _read_joint_state(self) -> JointState:
+        return self._latest_joint_state()
+
+    def _write_joint_velocity(self, qd: FloatArray) -> None:
+        self.link.check()
+        self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
+
+    def _write_stop(self) -> None:
+        self._send_stop()
+
+    def _deactivate(self) -> None:
+        super()._deactivate()
+        self._remote_deactivate()
+
+
+class RemotePanTilt(_JointStateMixin, PanTilt):
+    """A pan-tilt unit served by another process, reached over Zenoh."""
+
+    def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
+        super().__init__(name, _joint_limits(info, name), clock, float(info.get("watchdog_timeout_s", 0.1)))
+        self._init_remote(link, info)
+        self._init_joint_state()
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemotePanTilt:
+        link, info = _link_for(name, params, ctx, cls.kind)
+        return cls(name, link, info, ctx.clock)
+
+    def _read_joint_state(self) -> JointState:
+        return self._latest_joint_state()
+
+    def _write_joint_velocity(self, qd: FloatArray) -> None:
+        self.link.check()
+        self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
+
+    def _write_position(self, target: FloatArray, speed: FloatArray) -> None:
+        self.link.check()
+        self.link.send(Kind.POSITION, position=target, speed=speed)
+
+    def _write_stop(self) -> None:
+        self._send_stop()
+
+    def _deactivate(self) -> None:
+        super()._deactivate()
+        self._remote_deactivate()
+
+
+class RemoteWheeledBase(_RemoteMixin, WheeledBase):
+    """A differential-drive base served by another process, reached over Zenoh."""
+
+    def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
+        super().__init__(name, clock, float(info.get("watchdog_timeout_s", 0.1)),
+                         float(info.get("max_linear", 1.0)), float(info.get("max_angular", 1.5)))
+        self._init_remote(link, info)
+        self._odo = _Latest()
+        self._odo_lock = threading.Lock()
+        link.subscribe("odometry", self._on_odometry)
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteWheeledBase:
+        link, info = _link_for(name, params, ctx, cls.kind)
+        return cls(name, link, info, ctx.clock)
+
+    def _on_odometry(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._odo_lock:
+            self._odo.payload, self._odo.count, self._odo.arrived = payload, self._odo.count + 1, time.monotonic()
+
+    def _read_odometry(self) -> WheelOdometry:
+        self.link.check()
+        with self._odo_lock:
+            payload, arrived = self._odo.payload, self._odo.arrived
+        if payload is None:
+            raise DeviceTimeout(self.name, "no odometry received yet")
+        if time.monotonic() - arrived > self.link.params.stale_timeout_s:
+            raise DeviceTimeout(self.name, "odometry is stale (server stalled?)")
+        try:
+            return wire.decode_odometry(wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE, source=self.name),
+                                        self.name)
+        except ProtocolError:
+            self.count("bad_states")
+            raise
+
+    def _write_velocity(self, v: float, omega: float) -> None:
+        self.link.check()
+        self.link.send(Kind.BASE_VELOCITY, velocity=[v, omega])
+
+    def _write_stop(self) -> None:
+        if self.link.lost or not self.link.alive:
+            return
+        try:
+            self.link.send(Kind.STOP)
+        except Exception as exc:
+            log.warning("%s: sending stop failed: %s", self.name, exc)
+
+    def _deactivate(self) -> None:
+        super()._deactivate()
+        self._remote_deactivate()
+
+
+class RemoteDepthCamera(_RemoteMixin, DepthCamera):
+    """A depth camera served by another process, reached over Zenoh.
+
+    ``read(timeout)`` returns the next frame that arrived after the previous ``read`` (it waits for
+    one, up to ``timeout``, default ``frame_timeout_s``), decoded into a :class:`DepthFrame` with
+    writable arrays. Malformed frames are counted (``bad_frames``) and skipped.
+    """
+
+    def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
+        super().__init__(name, clock)
+        self._init_remote(link, info)
+        self._intrinsics = self._parse_intrinsics(info)
+        self._frame = _Latest()
+        self._returned = 0
+        link.subscribe("depth", self._on_frame)
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteDepthCamera:
+        link, info = _link_for(name, params, ctx, cls.kind)
+        return cls(name, link, info, ctx.clock)
+
+    def _parse_intrinsics(self, info: dict[str, Any]) -> CameraIntrinsics:
+        try:
+            k = info["intrinsics"]
+            return CameraIntrinsics(float(k["fx"]), float(k["fy"]), float(k["cx"]), float(k["cy"]),
+                                    int(k["width"]), int(k["height"]), tuple(k.get("distortion", ())))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ProtocolError(self.name, f"the device sent unusable intrinsics: {exc}") from None
+
+    def _on_back(self) -> None:
+        super()._on_back()
+        self._intrinsics = self._parse_intrinsics(self.info)
+
+    def _on_lost(self) -> None:
+        super()._on_lost()
+        with self.link.cond:
+            self.link.cond.notify_all()
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.info.get("rate_hz", 30.0))
+
+    @property
+    def max_frame_bytes(self) -> int:
+        k = self._intrinsics
+        # depth + amplitude (float32) + colour (3 x uint8) + header and descriptors
+        return k.width * k.height * 11 + 4096
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        size = len(sample.payload)
+        with self.link.cond:
+            if size > self.max_frame_bytes:
+                self.count("bad_frames")
+                log.warning("%s: oversize frame of %d bytes dropped", self.name, size)
+                return
+            self._frame.payload = sample.payload.to_bytes()
+            self._frame.count += 1
+            self._frame.arrived = time.monotonic()
+            self.link.cond.notify_all()
+
+    def _read_frame(self, timeout: float | None) -> DepthFrame:
+        wait = self.link.params.frame_timeout_s if timeout is None else max(0.0, timeout)
+        deadline = time.monotonic() + wait
+        while True:
+            with self.link.cond:
+                ok = self.link.cond.wait_for(
+                    lambda: self.link.lost or self._frame.count > self._returned,
+                    max(0.0, deadline - time.monotonic()),
+                )
+                self.link.check()
+                if not ok:
+                    raise DeviceTimeout(self.name, f"no new frame within {wait:.2f} s")
+                payload, self._returned = self._frame.payload, self._frame.count
+            assert payload is not None
+            try:
+                msg = wire.decode(payload, max_size=self.max_frame_bytes, kinds=frozenset({Kind.DEPTH_FRAME}),
+                                  copy=True, source=self.name)
+                frame = wire.decode_depth_frame(msg, self.name)
+            except ProtocolError as exc:
+                self.count("bad_frames")
+                log.warning("%s: bad frame dropped: %s", self.name, exc)
+                continue
+            if frame.depth.shape != self._intrinsics.shape:
+                self.count("bad_frames")
+                log.warning("%s: frame of shape %s, expected %s; dropped", self.name, frame.depth.shape,
+                            self._intrinsics.shape)
+                continue
+            return frame
+
+    def _deactivate(self) -> None:
+        self._remote_deactivate()
+
+
+class RemoteImu(_RemoteMixin, Imu):
+    """An IMU served by another process; ``read()`` drains the samples received since the last call."""
+
+    MAX_BUFFERED = 10_000
+
+    def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
+        super().__init__(name, clock)
+        self._init_remote(link, info)
+        self._samples: deque[ImuSample] = deque()
+        self._imu_lock = threading.Lock()
+        link.subscribe("imu", self._on_samples)
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteImu:
+        link, info = _link_for(name, params, ctx, cls.kind)
+        return cls(name, link, info, ctx.clock)
+
+    def _on_samples(self, sample: zenoh.Sample) -> None:
+        try:
+            samples = wire.decode_imu_samples(wire.decode(sample.payload.to_bytes(), max_size=8 * 1024 * 1024,
+                                                          source=self.name), self.name)
+        except ProtocolError as exc:
+            with self._imu_lock:
+                self.count("bad_frames")
+            log.warning("%s: bad IMU message dropped: %s", self.name, exc)
+            return
+        with self._imu_lock:
+            self._samples.extend(samples)
+            extra = len(self._samples) - self.MAX_BUFFERED
+            if extra > 0:
+                for _ in range(extra):
+                    self._samples.popleft()
+                self.count("dropped_samples", extra)
+
+    def _read_samples(self) -> list[ImuSample]:
+        self.link.check()
+        with self._imu_lock:
+            out = list(self._samples)
+            self._samples.clear()
+        return out
+
+    def _deactivate(self) -> None:
+        self._remote_deactivate()
+
+
+REMOTE_CLASSES: dict[str, type[Device]] = {
+    cls.kind: cls for cls in (RemoteArm, RemotePanTilt, RemoteWheeledBase, RemoteDepthCamera, RemoteImu)
+}

@@ -1,0 +1,631 @@
+"""Serve a rig's devices over Zenoh: state and frames out, commands and queries in.
+
+One :class:`RigServer` runs one loop thread that owns the devices: every tick it answers queued
+queries, applies queued commands (decoded, size-checked and, when the rig restricts command
+publishers, authenticated), advances the rig clock, polls every motion device (its watchdog stops
+it when remote commands stop), and publishes state and the frames that are due. Zenoh callbacks
+only enqueue, so no device is ever touched from two threads.
+
+Time: with a :class:`hal.clock.SimClock` the server owns time. It advances the rig clock in real
+time, ``clock.sleep_until(sim0 + (wall - wall0))``, so that remote clients see a live device.
+With a :class:`hal.clock.WallClock` (hardware) cameras are read by one thread each.
+
+Publishing never blocks the loop: messages go through a bounded outbox per device, sent by its own
+thread with congestion control BLOCK (Zenoh never drops them); when a slow link fills the outbox
+the oldest message is dropped and counted (``publish_overruns``), never silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hal.clock import Clock, SimClock, WallClock
+from hal.errors import CommandRejected, DepthServoError, EStopActive, ProtocolError
+from hal.interfaces import (
+    Arm,
+    DepthCamera,
+    Device,
+    Imu,
+    JointVelocityDevice,
+    LifecycleState,
+    MotionDevice,
+    PanTilt,
+    WheeledBase,
+)
+from hal.kinematics import DHChain
+from hal.rig import Rig
+from hal.transport import wire
+from hal.transport.security import AccessDenied, Verifier
+from hal.transport.session import DeviceKeys
+from hal.transport.wire import Kind, Role
+
+log = logging.getLogger(__name__)
+
+LIFECYCLE_TRANSITIONS = ("activate", "deactivate", "recover", "reset_estop", "estop", "stop")
+_COMMAND_QUEUE = 256
+_OUTBOX = 4
+
+
+class RateLimitedLog:
+    """Log warnings per reason, at most ``burst`` per ``period_s`` (then a count of the suppressed)."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 1.0, burst: int = 10) -> None:
+        self.logger = logger
+        self.period_s = period_s
+        self.burst = burst
+        self._window: dict[str, tuple[float, int]] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, reason: str, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        start, n = self._window.get(reason, (now, 0))
+        if now - start >= self.period_s:
+            start, n = now, 0
+        if n >= self.burst:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            self._window[reason] = (start, n)
+            return
+        self._window[reason] = (start, n + 1)
+        extra = self._suppressed.pop(reason, 0)
+        if extra:
+            self.logger.warning(msg + " (and %d more like it, not logged)", *args, extra)
+        else:
+            self.logger.warning(msg, *args)
+
+
+class Outbox:
+    """A bounded queue of (publisher, payload) sent by one thread; overruns drop the oldest."""
+
+    def __init__(self, name: str, on_overrun: Callable[[], None]) -> None:
+        self._q: queue.Queue[tuple[zenoh.Publisher, bytes | bytearray] | None] = queue.Queue(_OUTBOX)
+        self._on_overrun = on_overrun
+        self._thread = threading.Thread(target=self._run, name=f"outbox-{name}", daemon=True)
+        self._thread.start()
+
+    def put(self, publisher: zenoh.Publisher, payload: bytes | bytearray) -> None:
+        while True:
+            try:
+                self._q.put_nowait((publisher, payload))
+                return
+            except queue.Full:
+                try:
+                    self._q.get_nowait()
+                    self._on_overrun()
+                except queue.Empty:
+                    pass
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            pub, payload = item
+            try:
+                pub.put(bytes(payload))
+            except Exception as exc:  # a closed session while shutting down
+                log.debug("outbox: put failed: %s", exc)
+
+    def close(self, timeout: float = 1.0) -> None:
+        try:
+            self._q.put(None, timeout=timeout)
+        except queue.Full:
+            return
+        self._thread.join(timeout)
+
+
+def chain_to_dict(model: DHChain) -> dict[str, Any]:
+    """A DH chain as JSON (the proxy rebuilds it exactly, see hal.transport.proxy)."""
+    return {
+        "name": model.name,
+        "joints": [
+            {"a": j.a, "d": j.d, "alpha": j.alpha, "theta_offset": j.theta_offset,
+             "q_min": j.q_min, "q_max": j.q_max, "qd_max": j.qd_max}
+            for j in model.joints
+        ],
+        "base_T_0": model.base_T_0.tolist(),
+        "n_T_flange": model.n_T_flange.tolist(),
+    }
+
+
+def describe(device: Device, backend: str = "", rig: str = "") -> dict[str, Any]:
+    """The info reply of a device: kind, limits, model, intrinsics, rate, watchdog."""
+    info: dict[str, Any] = {
+        "name": device.name, "kind": device.kind, "backend": backend, "rig": rig,
+        "wire_version": wire.WIRE_VERSION, "state": device.state.value,
+    }
+    if isinstance(device, DepthCamera):
+        k = device.intrinsics
+        info["intrinsics"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
+                              "height": k.height, "distortion": list(k.distortion)}
+        info["rate_hz"] = float(device.rate_hz)
+    if isinstance(device, MotionDevice):
+        info["watchdog_timeout_s"] = device.watchdog.timeout
+    if isinstance(device, JointVelocityDevice):
+        lim = device.limits
+        info["limits"] = {
+            "q_min": lim.q_min.tolist(), "q_max": lim.q_max.tolist(), "qd_max": lim.qd_max.tolist(),
+            "qdd_max": None if lim.qdd_max is None else lim.qdd_max.tolist(),
+        }
+        info["dof"] = lim.dof
+    if isinstance(device, Arm):
+        info["model"] = chain_to_dict(device.model)
+        info["cartesian_limits"] = {
+            "linear_speed": device.cartesian_limits.linear_speed,
+            "angular_speed": device.cartesian_limits.angular_speed,
+        }
+    if isinstance(device, WheeledBase):
+        info["max_linear"] = device.max_linear
+        info["max_angular"] = device.max_angular
+    return info
+
+
+def health_dict(device: Device) -> dict[str, Any]:
+    h = device.health()
+    return {"name": h.name, "kind": h.kind, "state": h.state.value, "last_error": h.last_error,
+            "counters": dict(h.counters), "estop": h.estop}
+
+
+@dataclass
+class _Incoming:
+    key: str
+    payload: bytes | None
+    size: int
+
+
+class DeviceServer:
+    """One served device: publishers, command subscriber, queryables and a liveliness token."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: DeviceKeys,
+        device: Device,
+        *,
+        backend: str = "",
+        rig_name: str = "",
+        verifier: Verifier | None = None,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.device = device
+        self.backend = backend
+        self.rig_name = rig_name
+        self.verifier = verifier
+        self._log = RateLimitedLog(log)
+        self._incoming: queue.Queue[_Incoming] = queue.Queue(_COMMAND_QUEUE)
+        self._dropped_lock = threading.Lock()
+        self._dropped = 0
+        self._overruns = 0
+        self._state_seq = 0
+        self._next_frame_t: float | None = None
+        self._frame_t0: float | None = None
+        self._last_frame_stamp: tuple[float, int] | None = None
+        self._declared: list[Any] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self.outbox = Outbox(device.name, self._overrun)
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._queryables: list[zenoh.Queryable[Any]] = []
+        self._camera_thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # -- declaration -----------------------------------------------------------------------
+    def declare(self) -> None:
+        s, k, dev = self.session, self.keys, self.device
+        block = zenoh.CongestionControl.BLOCK
+        if isinstance(dev, DepthCamera):
+            self._pubs["depth"] = s.declare_publisher(
+                k.state("depth"), congestion_control=block, priority=zenoh.Priority.DATA, express=False
+            )
+        if isinstance(dev, JointVelocityDevice):
+            self._pubs["joint_state"] = s.declare_publisher(
+                k.state("joint_state"), congestion_control=block, priority=zenoh.Priority.DATA_HIGH
+            )
+        if isinstance(dev, WheeledBase):
+            self._pubs["odometry"] = s.declare_publisher(
+                k.state("odometry"), congestion_control=block, priority=zenoh.Priority.DATA_HIGH
+            )
+        if isinstance(dev, Imu):
+            self._pubs["imu"] = s.declare_publisher(
+                k.state("imu"), congestion_control=block, priority=zenoh.Priority.DATA_HIGH
+            )
+        if isinstance(dev, MotionDevice):
+            self._declared.append(s.declare_subscriber(k.cmd_all, self._on_command))
+        for what in ("info", "intrinsics", "limits", "health"):
+            self._queryables.append(s.declare_queryable(k.query(what)))
+        self._queryables.append(s.declare_queryable(k.lifecycle))
+        self._token = s.liveliness().declare_token(k.alive)
+        log.info("serving %s (%s) under %s", dev.name, dev.kind, k.base)
+
+    def _overrun(self) -> None:
+        with self._dropped_lock:
+            self._overruns += 1
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: check the size before copying, then hand over to the loop thread."""
+        size = len(sample.payload)
+        payload = sample.payload.to_bytes() if size <= wire.COMMAND_MAX_SIZE else None
+        try:
+            self._incoming.put_nowait(_Incoming(str(sample.key_expr), payload, size))
+        except queue.Full:
+            with self._dropped_lock:
+                self._dropped += 1
+
+    # -- loop-thread work ------------------------------------------------------------------
+    def _flush_counters(self) -> None:
+        with self._dropped_lock:
+            dropped, overruns = self._dropped, self._overruns
+            self._dropped = self._overruns = 0
+        if dropped:
+            self.device.count("dropped_commands", dropped)
+            self._log.warning("dropped", "%s: command queue full, %d commands dropped", self.device.name, dropped)
+        if overruns:
+            self.device.count("publish_overruns", overruns)
+
+    def handle_commands(self) -> None:
+        self._flush_counters()
+        while True:
+            try:
+                item = self._incoming.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(item)
+
+    def _reject(self, counter: str, reason: str) -> None:
+        self.device.count(counter)
+        self._log.warning(counter, "%s: %s rejected: %s", self.device.name, counter.replace("_", " "), reason)
+
+    def _authenticate(self, msg: wire.Message, key: str) -> bool:
+        if self.verifier is None:
+            return True
+        try:
+            self.verifier.verify(msg, key, self.device.name)
+            return True
+        except AccessDenied as exc:
+            self._reject("unauthorized_commands", str(exc))
+            return False
+
+    def _apply(self, item: _Incoming) -> None:
+        dev = self.device
+        if item.payload is None:
+            self._reject("bad_commands", f"oversize payload of {item.size} bytes on {item.key}")
+            return
+        try:
+            msg = wire.decode(item.payload, max_size=wire.COMMAND_MAX_SIZE, kinds=wire.COMMAND_KINDS,
+                              source=dev.name)
+        except ProtocolError as exc:
+            self._reject("bad_commands", f"{exc} (on {item.key})")
+            return
+        expected = self.keys.cmd(_COMMAND_TOPICS[msg.kind])
+        if item.key != expected:
+            self._reject("bad_commands", f"{msg.kind.name} on {item.key}, expected {expected}")
+            return
+        if not self._authenticate(msg, item.key):
+            return
+        try:
+            self._execute(msg)
+        except (CommandRejected, EStopActive, ProtocolError) as exc:
+            # already counted (by the base classes, which also held the device still, or _execute)
+            self._log.warning("exec", "%s: command %s refused: %s", dev.name, msg.kind.name, exc)
+        except DepthServoError as exc:  # not active, device fault
+            dev.count("rejected_commands")
+            self._log.warning("exec", "%s: command %s refused: %s", dev.name, msg.kind.name, exc)
+
+    def _execute(self, msg: wire.Message) -> None:
+        dev = self.device
+        assert isinstance(dev, MotionDevice)
+        kind = msg.kind
+        if kind == Kind.STOP:
+            dev.stop()
+        elif kind == Kind.ESTOP:
+            dev.estop(msg.text() or "remote e-stop")
+        elif kind == Kind.RESET_ESTOP:
+            dev.reset_estop()
+        elif kind == Kind.JOINT_VELOCITY and isinstance(dev, JointVelocityDevice):
+            dev.set_joint_velocity(msg.arrays[Role.VELOCITY])
+        elif kind == Kind.POSITION and isinstance(dev, PanTilt):
+            target, speed = msg.arrays[Role.POSITION], msg.arrays[Role.SPEED]
+            if target.shape != (2,) or speed.shape != (2,) or not np.all(np.isfinite(speed)):
+                dev.count("rejected_commands")
+                raise ProtocolError(dev.name, "position command needs 2 targets and 2 finite speeds")
+            dev.move_to(float(target[0]), float(target[1]), speed=float(np.max(np.abs(speed))))
+        elif kind == Kind.BASE_VELOCITY and isinstance(dev, WheeledBase):
+            v = msg.arrays[Role.VELOCITY]
+            if v.shape != (2,):
+                dev.count("rejected_commands")
+                raise ProtocolError(dev.name, f"base velocity needs (v, omega), got shape {v.shape}")
+            dev.set_velocity(float(v[0]), float(v[1]))
+        else:
+            dev.count("rejected_commands")
+            raise ProtocolError(dev.name, f"a {dev.kind} does not take {kind.name} commands")
+
+    def handle_queries(self) -> None:
+        for qbl in self._queryables:
+            while True:
+                query = qbl.try_recv()
+                if query is None:
+                    break
+                with query:
+                    self._answer(query, str(qbl.key_expr))
+
+    def _answer(self, query: zenoh.Query, key: str) -> None:
+        dev = self.device
+        try:
+            if key == self.keys.lifecycle:
+                reply = self._lifecycle(query)
+            else:
+                what = key.rsplit("/", 1)[-1]
+                info = describe(dev, self.backend, self.rig_name)
+                if what == "info":
+                    reply = info
+                elif what == "health":
+                    reply = health_dict(dev)
+                elif what == "intrinsics":
+                    reply = info.get("intrinsics") or {}
+                else:
+                    reply = {k: info[k] for k in ("limits", "cartesian_limits", "max_linear", "max_angular",
+                                                  "watchdog_timeout_s") if k in info}
+            query.reply(key, bytes(wire.encode_json(reply)))
+        except DepthServoError as exc:
+            query.reply_err(bytes(wire.encode_json({"error": str(exc), "type": type(exc).__name__})))
+
+    def _lifecycle(self, query: zenoh.Query) -> dict[str, Any]:
+        dev = self.device
+        if str(query.key_expr) != self.keys.lifecycle:
+            self._reject("bad_commands", f"lifecycle query on {query.key_expr} (must name the key exactly)")
+            raise AccessDenied(dev.name, "lifecycle queries must name the lifecycle key exactly")
+        payload = query.payload
+        if payload is None or len(payload) > wire.COMMAND_MAX_SIZE:
+            self._reject("bad_commands", "lifecycle query without a valid payload")
+            raise ProtocolError(dev.name, "lifecycle query needs a LIFECYCLE message")
+        try:
+            msg = wire.decode(payload.to_bytes(), max_size=wire.COMMAND_MAX_SIZE,
+                              kinds=frozenset({Kind.LIFECYCLE}), source=dev.name)
+        except ProtocolError as exc:
+            self._reject("bad_commands", str(exc))
+            raise
+        if not self._authenticate(msg, self.keys.lifecycle):
+            raise AccessDenied(dev.name, "lifecycle transition refused by the access rules")
+        transition = msg.text()
+        if transition not in LIFECYCLE_TRANSITIONS:
+            self._reject("bad_commands", f"unknown transition {transition!r}")
+            raise ProtocolError(dev.name, f"unknown transition {transition!r} (allowed: {LIFECYCLE_TRANSITIONS})")
+        log.info("%s: remote %s", dev.name, transition)
+        if transition == "activate":
+            if dev.state == LifecycleState.ERROR:
+                dev.recover()
+            dev.activate()
+        elif transition == "deactivate":
+            dev.deactivate()
+        elif transition == "recover":
+            dev.recover()
+        elif isinstance(dev, MotionDevice):
+            if transition == "reset_estop":
+                dev.reset_estop()
+            elif transition == "estop":
+                dev.estop("remote e-stop")
+            else:
+                dev.stop()
+        return {"ok": True, "state": dev.state.value, "health": health_dict(dev)}
+
+    def poll(self) -> None:
+        if isinstance(self.device, MotionDevice):
+            self.device.poll()
+
+    def publish_state(self) -> None:
+        dev = self.device
+        if dev.state in (LifecycleState.UNCONFIGURED, LifecycleState.CLOSED):
+            return
+        try:
+            if isinstance(dev, JointVelocityDevice):
+                self._state_seq += 1
+                self.outbox.put(self._pubs["joint_state"], wire.encode_joint_state(dev.joint_state(), self._state_seq))
+            elif isinstance(dev, WheeledBase):
+                self._state_seq += 1
+                self.outbox.put(self._pubs["odometry"], wire.encode_odometry(dev.odometry(), self._state_seq))
+            elif isinstance(dev, Imu) and dev.state == LifecycleState.ACTIVE:
+                samples = dev.read()
+                if samples:
+                    self._state_seq += 1
+                    self.outbox.put(self._pubs["imu"], wire.encode_imu_samples(samples, self._state_seq))
+        except DepthServoError as exc:
+            self._log.warning("state", "%s: reading state failed: %s", dev.name, exc)
+
+    def publish_frame_if_due(self, now: float) -> None:
+        """Read and publish a frame when one is due (simulated rigs, loop thread)."""
+        cam = self.device
+        if not isinstance(cam, DepthCamera) or cam.state != LifecycleState.ACTIVE:
+            return
+        rate = max(cam.rate_hz, 1e-3)
+        if self._frame_t0 is None:
+            self._frame_t0 = now
+            self._next_frame_t = now
+        if self._next_frame_t is not None and now + 1e-9 < self._next_frame_t:
+            return
+        k = math.floor((now - self._frame_t0) * rate + 1e-6)
+        self._next_frame_t = self._frame_t0 + (k + 1) / rate
+        self._publish_frame(timeout=0.0)
+
+    def _publish_frame(self, timeout: float | None) -> None:
+        cam = self.device
+        assert isinstance(cam, DepthCamera)
+        try:
+            frame = cam.read(timeout=timeout)
+        except DepthServoError as exc:
+            self._log.warning("frame", "%s: no frame: %s", cam.name, exc)
+            return
+        stamp = (frame.timestamp, frame.sequence)
+        if stamp == self._last_frame_stamp:
+            return  # the camera had no new frame yet
+        self._last_frame_stamp = stamp
+        self.outbox.put(self._pubs["depth"], wire.encode_depth_frame(frame))
+
+    def start_camera_thread(self) -> None:
+        """Hardware cameras block in read(): give each its own thread."""
+        cam = self.device
+        assert isinstance(cam, DepthCamera)
+
+        def run() -> None:
+            while not self._stop.is_set():
+                if cam.state != LifecycleState.ACTIVE:
+                    self._stop.wait(0.05)
+                    continue
+                self._publish_frame(timeout=1.0)
+
+        self._camera_thread = threading.Thread(target=run, name=f"camera-{cam.name}", daemon=True)
+        self._camera_thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._camera_thread is not None:
+            self._camera_thread.join(2.0)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as exc:
+                log.debug("undeclare token: %s", exc)
+            self._token = None
+        self.outbox.close()
+        for obj in [*self._declared, *self._queryables, *self._pubs.values()]:
+            try:
+                obj.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        self._declared.clear()
+        self._queryables.clear()
+        self._pubs.clear()
+
+
+_COMMAND_TOPICS: dict[Kind, str] = {
+    Kind.JOINT_VELOCITY: "joint_velocity",
+    Kind.STOP: "stop",
+    Kind.POSITION: "position",
+    Kind.BASE_VELOCITY: "base_velocity",
+    Kind.ESTOP: "estop",
+    Kind.RESET_ESTOP: "reset_estop",
+}
+
+
+def command_topic(kind: Kind) -> str:
+    """The key suffix (under ``<ns>/<device>/cmd/``) that carries commands of ``kind``."""
+    return _COMMAND_TOPICS[kind]
+
+
+class RigServer:
+    """Serve devices of a built rig over one Zenoh session."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        session: zenoh.Session,
+        *,
+        namespace: str,
+        devices: list[str] | None = None,
+        verifier: Verifier | None = None,
+        tick_s: float = 0.005,
+        state_period_s: float = 0.01,
+        activate_all: bool = False,
+    ) -> None:
+        self.rig = rig
+        self.session = session
+        self.namespace = namespace
+        self.tick_s = tick_s
+        self.state_period_s = state_period_s
+        self.activate_all = activate_all
+        names = list(devices) if devices else list(rig.devices)
+        unknown = [n for n in names if n not in rig.devices]
+        if unknown:
+            raise DepthServoError(f"serve: no device {unknown} in rig {rig.config.name!r} "
+                                  f"(devices: {', '.join(rig.devices)})")
+        self.servers = [
+            DeviceServer(session, DeviceKeys(namespace, n), rig.devices[n],
+                         backend=rig.config.devices[n].backend, rig_name=rig.config.name, verifier=verifier)
+            for n in names
+        ]
+        self._wall = WallClock()
+        self._wall0 = 0.0
+        self._sim0 = 0.0
+        self._next_state = 0.0
+        self._started = False
+
+    @property
+    def clock(self) -> Clock:
+        return self.rig.clock
+
+    @property
+    def simulated(self) -> bool:
+        return isinstance(self.rig.clock, SimClock)
+
+    def start(self) -> None:
+        """Connect the devices, activate sensors (motion devices wait for a remote 'activate')."""
+        for srv in self.servers:
+            dev = srv.device
+            dev.connect()
+            if self.activate_all or not isinstance(dev, MotionDevice):
+                dev.activate()
+        for srv in self.servers:
+            srv.declare()
+            if not self.simulated and isinstance(srv.device, DepthCamera):
+                srv.start_camera_thread()
+        self._wall0 = self._wall.now()
+        self._sim0 = self.clock.now()
+        self._started = True
+
+    def tick(self) -> None:
+        """One loop iteration (see the module doc)."""
+        for srv in self.servers:
+            srv.handle_queries()
+            srv.handle_commands()
+        if self.simulated:
+            target = self._sim0 + (self._wall.now() - self._wall0)
+            if target > self.clock.now():
+                self.clock.sleep_until(target)
+        for srv in self.servers:
+            srv.poll()
+        now = self.clock.now()
+        if now >= self._next_state:
+            self._next_state = now + self.state_period_s
+            for srv in self.servers:
+                srv.publish_state()
+        if self.simulated:
+            for srv in self.servers:
+                srv.publish_frame_if_due(now)
+
+    def serve(
+        self,
+        stop: threading.Event | None = None,
+        duration: float | None = None,
+        on_tick: Callable[[], None] | None = None,
+    ) -> None:
+        """Run ticks in real time until ``stop`` is set or ``duration`` (wall seconds) has passed.
+
+        ``on_tick`` runs in the loop thread after every tick (extra queryables of a tool or test
+        that must not touch the devices from another thread).
+        """
+        if not self._started:
+            self.start()
+        stop = stop or threading.Event()
+        t_end = None if duration is None else self._wall.now() + duration
+        next_tick = self._wall.now()
+        while not stop.is_set():
+            self.tick()
+            if on_tick is not None:
+                on_tick()
+            now = self._wall.now()
+            if t_end is not None and now >= t_end:
+                break
+            next_tick = max(next_tick + self.tick_s, now)
+            self._wall.sleep_until(next_tick)
+
+    def close(self) -> None:
+        for srv in self.servers:
+            srv.close()

@@ -1,0 +1,290 @@
+"""Zenoh sessions from a rig's ``transport`` section, and the key layout of a served rig.
+
+Defaults are the embedded, router-less setup: peers on 127.0.0.1 with explicit listen/connect
+endpoints and multicast scouting off (so that nothing depends on multicast). The ``transport``
+section of a rig maps onto the Zenoh configuration as follows:
+
+==========================  ======================================================================
+rig key                      Zenoh configuration
+==========================  ======================================================================
+mode                        ``mode`` (peer, client or router)
+listen / connect            ``listen/endpoints``, ``connect/endpoints`` (peers with no listen
+                            endpoint listen on ``tcp/127.0.0.1:0`` so that local peers can mesh)
+multicast_scouting          ``scouting/multicast/enabled``
+auth                        ``transport/auth/usrpwd/{user, password, dictionary_file}``
+tls                         ``transport/link/tls/{root_ca_certificate, listen_*, connect_*}``,
+                            ``enable_mtls`` when this node has both a listen and a connect identity
+access_control              either Zenoh's own ``access_control`` document (has ``rules``), passed
+                            through, or the short form below
+==========================  ======================================================================
+
+Short form of ``access_control`` (see docs/zenoh_transport.md)::
+
+    access_control:
+      command_publishers: [controller]   # user names that may command devices and controllers
+      zenoh_rules: true                  # also deny them in Zenoh's access control (network layer)
+      max_command_age_s: 5.0             # signed commands older than this are refused
+
+Key layout under the rig namespace ``ns`` (see :class:`DeviceKeys`, :class:`ControllerKeys`)::
+
+    ns/<device>/depth | joint_state | odometry | imu     state and frames (published by the server)
+    ns/<device>/info | intrinsics | limits | health     queryables
+    ns/<device>/cmd/<command>                            commands (subscriber)
+    ns/<device>/cmd/lifecycle                            lifecycle transitions (queryable)
+    ns/<device>/alive                                    liveliness token
+    ns/ctl/<name>/status | info | alive | cmd/<verb>     controller services
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hal.config import TransportConfig, pydantic_to_config_error
+from hal.errors import ConfigError, DepthServoError
+from hal.transport.security import Signer, Verifier, read_dictionary
+
+log = logging.getLogger(__name__)
+
+#: Default endpoint of ``depthservo serve`` when the rig names none.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+CONTROLLER_SPACE = "ctl"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_RAW_ACL_KEYS = {"enabled", "default_permission", "rules", "subjects", "policies"}
+
+
+class CommandAccess(BaseModel):
+    """Short form of ``transport.access_control``: who may publish on command keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    command_publishers: list[str] = Field(
+        min_length=1, description="Zenoh user names allowed to command devices and controllers"
+    )
+    zenoh_rules: bool = Field(True, description="also deny everyone else in Zenoh's access control")
+    max_command_age_s: float = Field(5.0, gt=0.0, description="refuse signed commands older than this")
+
+
+def check_chunk(name: str, what: str = "name") -> str:
+    """A key-expression chunk: letters, digits, ``_ . -`` (no ``/``, wildcards or ``@``)."""
+    if not _CHUNK.match(name or ""):
+        raise ConfigError("", what, f"{name!r} is not a valid key chunk (letters, digits, '_', '.', '-')")
+    return name
+
+
+def check_namespace(ns: str) -> str:
+    for chunk in ns.split("/"):
+        check_chunk(chunk, "transport.namespace")
+    return ns
+
+
+@dataclass(frozen=True)
+class DeviceKeys:
+    """Key expressions of one served device."""
+
+    namespace: str
+    device: str
+
+    def __post_init__(self) -> None:
+        check_namespace(self.namespace)
+        check_chunk(self.device, "device name")
+        if self.device == CONTROLLER_SPACE:
+            raise ConfigError("", "device name", f"{CONTROLLER_SPACE!r} is reserved for controller services")
+
+    @property
+    def base(self) -> str:
+        return f"{self.namespace}/{self.device}"
+
+    def state(self, topic: str) -> str:
+        return f"{self.base}/{topic}"
+
+    def query(self, what: str) -> str:
+        return f"{self.base}/{what}"
+
+    def cmd(self, command: str) -> str:
+        return f"{self.base}/cmd/{command}"
+
+    @property
+    def cmd_all(self) -> str:
+        return f"{self.base}/cmd/**"
+
+    @property
+    def lifecycle(self) -> str:
+        return self.cmd("lifecycle")
+
+    @property
+    def alive(self) -> str:
+        return f"{self.base}/alive"
+
+
+@dataclass(frozen=True)
+class ControllerKeys:
+    """Key expressions of one controller service."""
+
+    namespace: str
+    name: str
+
+    def __post_init__(self) -> None:
+        check_namespace(self.namespace)
+        check_chunk(self.name, "controller name")
+
+    @property
+    def base(self) -> str:
+        return f"{self.namespace}/{CONTROLLER_SPACE}/{self.name}"
+
+    @property
+    def status(self) -> str:
+        return f"{self.base}/status"
+
+    @property
+    def info(self) -> str:
+        return f"{self.base}/info"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.base}/alive"
+
+    def cmd(self, verb: str) -> str:
+        return f"{self.base}/cmd/{verb}"
+
+
+def command_access(transport: TransportConfig) -> CommandAccess | None:
+    """The short form of ``access_control`` when the rig uses it, else None."""
+    acl = transport.access_control
+    if not acl or _RAW_ACL_KEYS & set(acl):
+        return None
+    try:
+        return CommandAccess.model_validate(acl)
+    except ValidationError as exc:
+        raise pydantic_to_config_error(exc, "", "transport.access_control") from None
+
+
+def zenoh_access_control(transport: TransportConfig) -> dict[str, Any] | None:
+    """Zenoh's ``access_control`` document for this node, or None when access control is off."""
+    acl = transport.access_control
+    if not acl:
+        return None
+    if _RAW_ACL_KEYS & set(acl):
+        return {"enabled": True, **acl}
+    access = command_access(transport)
+    assert access is not None
+    if not access.zenoh_rules:
+        return None
+    if transport.auth is None or transport.auth.dictionary_file is None:
+        log.warning(
+            "access_control.command_publishers: no auth.dictionary_file on this node, so Zenoh cannot "
+            "tell users apart here; commands are still checked by their signatures"
+        )
+        return None
+    others = sorted(set(read_dictionary(transport.auth.dictionary_file)) - set(access.command_publishers))
+    if not others:
+        return None
+    ns = transport.namespace
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {
+                "id": "depthservo-deny-commands",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "query"],
+                "key_exprs": [f"{ns}/**/cmd/**"],
+            }
+        ],
+        "subjects": [{"id": "depthservo-not-commanders", "usernames": others}],
+        "policies": [{"rules": ["depthservo-deny-commands"], "subjects": ["depthservo-not-commanders"]}],
+    }
+
+
+def zenoh_config(
+    transport: TransportConfig,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+) -> zenoh.Config:
+    """A :class:`zenoh.Config` for this node (``listen``/``connect`` override the rig's)."""
+    cfg = zenoh.Config()
+    listen_eps = list(listen if listen is not None else transport.listen)
+    connect_eps = list(connect if connect is not None else transport.connect)
+    if not listen_eps and transport.mode == "peer":
+        listen_eps = ["tcp/127.0.0.1:0"]
+    entries: dict[str, Any] = {
+        "mode": transport.mode,
+        "listen/endpoints": listen_eps,
+        "connect/endpoints": connect_eps,
+        # reconnect quickly to a device that restarts (default back-off grows to several seconds)
+        "connect/retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5},
+        "scouting/multicast/enabled": transport.multicast_scouting,
+    }
+    if transport.auth is not None:
+        a = transport.auth
+        usrpwd: dict[str, Any] = {"user": a.user}
+        if a.password is not None:
+            usrpwd["password"] = a.password
+        if a.dictionary_file is not None:
+            usrpwd["dictionary_file"] = str(Path(a.dictionary_file))
+        entries["transport/auth/usrpwd"] = usrpwd
+    if transport.tls is not None:
+        t = transport.tls
+        tls: dict[str, Any] = {"root_ca_certificate": t.root_ca_certificate}
+        for name in ("connect_certificate", "connect_private_key", "listen_certificate", "listen_private_key"):
+            value = getattr(t, name)
+            if value is not None:
+                tls[name] = value
+        if t.connect_certificate and t.connect_private_key and t.listen_certificate and t.listen_private_key:
+            tls["enable_mtls"] = True
+        for key, value in tls.items():
+            entries[f"transport/link/tls/{key}"] = value
+    acl = zenoh_access_control(transport)
+    if acl is not None:
+        entries["access_control"] = acl
+    for key, value in entries.items():
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise ConfigError("", f"transport ({key})", f"Zenoh refused {value!r}: {exc}") from None
+    return cfg
+
+
+def open_session(
+    transport: TransportConfig, *, listen: list[str] | None = None, connect: list[str] | None = None
+) -> zenoh.Session:
+    """Open a Zenoh session for this node; a failure is a :class:`DepthServoError` with the cause."""
+    cfg = zenoh_config(transport, listen=listen, connect=connect)
+    try:
+        return zenoh.open(cfg)
+    except Exception as exc:
+        eps = listen if listen is not None else transport.listen
+        raise DepthServoError(
+            f"cannot open a Zenoh session (listen {eps}): {exc}; is the port already in use?"
+        ) from None
+
+
+def signer_for(transport: TransportConfig) -> Signer | None:
+    """Signs this node's commands when it has a user name and password."""
+    a = transport.auth
+    if a is None or a.password is None:
+        return None
+    return Signer(a.user, a.password)
+
+
+def verifier_for(transport: TransportConfig) -> Verifier | None:
+    """Checks incoming commands when the rig restricts command publishers (short form)."""
+    access = command_access(transport)
+    if access is None:
+        return None
+    a = transport.auth
+    if a is None or a.dictionary_file is None:
+        raise ConfigError(
+            "", "transport.auth.dictionary_file",
+            "access_control.command_publishers needs a user dictionary on the node that checks commands",
+        )
+    return Verifier(read_dictionary(a.dictionary_file), access.command_publishers, access.max_command_age_s)

@@ -1,0 +1,370 @@
+"""Simulated depth cameras: a Kinect v1 and a SwissRanger-like time-of-flight camera.
+
+A camera renders the pybullet world with TinyRenderer from
+
+    world_T_c = world_T_mount(parent) parent_T_c
+
+where the parent is the device named by the rig's ``mount.parent`` (an arm: its flange, so
+world_T_c = world_T_base base_T_flange(q) e_T_c; a pan-tilt: its camera frame; a wheeled base:
+its body frame) and parent_T_c the mount transform (camera convention: x right, y down, z along
+the optical axis). A camera mounted on ``world`` stays at its transform; a camera without a
+mount stands at the scene's ``desired`` view (or at the origin). The carrying robot's own bodies
+are not drawn into its camera (``see_mount: true`` draws them).
+
+Rendering is exact geometry (projection built from the intrinsics, metric z-depth, see
+:mod:`sim_backends.world`); the sensor models of :mod:`sim_backends.sensor_models` turn it into
+measurements (``noise: false`` keeps the exact geometry).
+
+Frames: frame k exists at t0 + k / rate (t0 = activation time). ``read()`` returns the newest
+frame; it is rendered when first asked for (the world as it is at that moment: in lockstep a loop
+that reads once per frame period sees each frame exactly at its time) and then returned again until
+the next frame is due. ``sequence`` is k, ``timestamp`` the render time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from hal.clock import Clock
+from hal.errors import LifecycleError
+from hal.interfaces import DepthCamera, GroundTruth
+from hal.types import CameraIntrinsics, DepthFrame, Pose
+from sim_backends.common import SimMount, mount_parent
+from sim_backends.sensor_models import KinectModel, KinectNoise, ToFModel, ToFNoise
+from sim_backends.world import RenderResult, RenderSpec, SimWorld, world_for
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+KINECT_INTRINSICS_640 = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+TOF_INTRINSICS = CameraIntrinsics(250.3, 250.3, 89.2, 70.0, 176, 144)
+
+
+class SimCamera(DepthCamera, GroundTruth):
+    """Shared machinery of the simulated cameras: pose, frame timing, rendering."""
+
+    def __init__(
+        self,
+        name: str,
+        world: SimWorld,
+        spec: RenderSpec,
+        rate_hz: float,
+        parent: SimMount | None = None,
+        parent_T_camera: ArrayLike | None = None,
+        see_mount: bool = False,
+        clock: Clock | None = None,
+        seed_offset: int | None = None,
+    ) -> None:
+        super().__init__(name, clock or world.clock)
+        self.world = world
+        self.spec = spec
+        self._rate = float(rate_hz)
+        self.parent = parent
+        self.parent_T_camera = np.array(
+            parent_T_camera if parent_T_camera is not None else np.eye(4), dtype=np.float64
+        )
+        self.see_mount = see_mount
+        self.rng = world.rng(seed_offset if seed_offset is not None else f"camera:{name}")
+        self._t0: float | None = None
+        self._last_frame: DepthFrame | None = None
+        self._last_k = -1
+        self.last_render: RenderResult | None = None
+
+    # -- hal ---------------------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.spec.intrinsics
+
+    @property
+    def rate_hz(self) -> float:
+        return self._rate
+
+    def _connect(self) -> None:
+        if self.world.closed:
+            raise LifecycleError(self.name, "the simulated world is closed")
+
+    def _activate(self) -> None:
+        self._t0 = self.clock.now()
+        self._last_frame = None
+        self._last_k = -1
+
+    def _read_frame(self, timeout: float | None) -> DepthFrame:
+        self.world.catch_up()
+        now = self.clock.now()
+        t0 = self._t0 if self._t0 is not None else now
+        k = math.floor((now - t0) * self._rate + 1e-6)
+        if self._last_frame is not None and k <= self._last_k:
+            return self._last_frame
+        frame = self.capture(sequence=max(k, 0))
+        self._last_frame = frame
+        self._last_k = k
+        return frame
+
+    def capture(self, sequence: int = 0) -> DepthFrame:
+        """Render and measure now, whatever the frame timing (also usable when not active)."""
+        render = self.render_truth()
+        self.last_render = render
+        depth, amplitude, color = self._measure(render)
+        return DepthFrame(
+            depth=depth,
+            intrinsics=self.spec.intrinsics,
+            timestamp=float(self.world.time),
+            frame_id=self.name,
+            sequence=sequence,
+            amplitude=amplitude,
+            color=color,
+        )
+
+    # -- geometry ------------------------------------------------------------------------------
+    def world_T_camera(self) -> FloatArray:  # noqa: N802
+        if self.parent is None:
+            return self.parent_T_camera.copy()
+        return self.parent.world_T_mount() @ self.parent_T_camera
+
+    def true_pose(self) -> Pose:
+        """world_T_camera (camera convention x right, y down, z forward)."""
+        return Pose(self.world_T_camera(), "world", self.name)
+
+    def place(self, world_T_camera: ArrayLike) -> None:
+        """Sim-only: put a world-mounted camera at a pose (for tests and demos)."""
+        if self.parent is not None:
+            raise LifecycleError(self.name, "place(): the camera rides on a device; move that device instead")
+        self.parent_T_camera = Pose(
+            np.asarray(world_T_camera, dtype=np.float64), "world", self.name
+        ).matrix.copy()
+
+    def hidden_bodies(self) -> list[int]:
+        if self.see_mount or self.parent is None:
+            return []
+        return list(self.parent.sim_bodies())
+
+    def render_truth(self, segmentation: bool | None = None) -> RenderResult:
+        """Exact rendering (z-depth, colour) from the current pose."""
+        seg = self._needs_segmentation() if segmentation is None else segmentation
+        return self.world.render(self.spec, self.world_T_camera(), self.hidden_bodies(), segmentation=seg)
+
+    # -- per-model hooks -------------------------------------------------------------------------
+    def _needs_segmentation(self) -> bool:
+        return False
+
+    def _measure(
+        self, render: RenderResult
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None, NDArray[np.uint8] | None]:
+        raise NotImplementedError
+
+
+def _resolve_pose(ctx: Any, name: str, world: SimWorld) -> tuple[SimMount | None, FloatArray]:
+    parent, transform = mount_parent(ctx, name)
+    if transform is None:
+        view = world.scene.views.get("desired")
+        return None, (np.array(view) if view is not None else np.eye(4))
+    return parent, transform
+
+
+# ------------------------------------------------------------------------------------------------
+# Kinect v1
+# ------------------------------------------------------------------------------------------------
+
+
+class KinectParams(BaseModel):
+    """Parameters of the simulated Kinect v1 (defaults: ../shared/REFERENCE.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    width: int = Field(320, description="image width: 640, 320 (the seed's 320x240), 160 or 80")
+    height: int = Field(240, description="image height: 480, 240, 120 or 60")
+    noise: bool = Field(True, description="sensor model on; false = exact geometry inside the range")
+    rate_hz: float = Field(30.0, gt=0.0, le=60.0, description="frame rate (Hz)")
+    fx: float = Field(525.0, gt=0, description="focal length at 640x480 (px)")
+    fy: float = Field(525.0, gt=0, description="focal length at 640x480 (px)")
+    cx: float = Field(319.5, description="principal point at 640x480 (px)")
+    cy: float = Field(239.5, description="principal point at 640x480 (px)")
+    min_range: float = Field(0.8, gt=0, description="no measurement closer (m)")
+    max_range: float = Field(4.0, gt=0, description="no measurement farther (m)")
+    axial_sigma: tuple[float, float, float] = Field(
+        (0.0012, 0.0019, 0.4), description="sigma_z = a + b (z - z0)^2 (m): (a, b, z0)"
+    )
+    axial_angle_coeff: float = Field(0.0001, ge=0, description="grazing term c/sqrt(z) th^2/(pi/2-th)^2 (m)")
+    lateral_px: float = Field(0.8, ge=0, description="lateral noise at 640x480 (px), scaled with the width")
+    lateral_angle_coeff: float = Field(0.035, ge=0, description="lateral grazing term (px)")
+    quantise: bool = Field(True, description="disparity quantisation (~0.00307 z^2 m per step)")
+    projector_offset_m: float = Field(
+        0.075, description="IR projector x in the camera frame (m); 0: no shadows"
+    )
+    max_incidence_deg: float = Field(78.0, gt=0, lt=90, description="no measurement at more grazing angles")
+    min_reflectivity: float = Field(0.05, ge=0, le=1, description="no measurement on darker surfaces")
+    edge_dropout: float = Field(0.3, ge=0, le=1, description="drop-out probability at the rims of holes")
+    near_plane: float = Field(0.1, gt=0, description="rendering near plane (m)")
+    far_plane: float = Field(10.0, gt=0, description="rendering far plane (m)")
+    see_mount: bool = Field(False, description="draw the carrying robot into the image")
+    seed_offset: int | None = Field(None, description="noise seed offset (default: from the device name)")
+
+    @model_validator(mode="after")
+    def _check(self) -> KinectParams:
+        if (self.width, self.height) not in ((640, 480), (320, 240), (160, 120), (80, 60)):
+            raise ValueError(f"resolution {self.width}x{self.height}: use 640x480, 320x240, 160x120 or 80x60")
+        if not self.min_range < self.max_range:
+            raise ValueError("min_range must be below max_range")
+        if not (self.near_plane < self.min_range and self.far_plane > self.max_range):
+            raise ValueError("need near_plane < min_range and far_plane > max_range")
+        return self
+
+    def model(self) -> KinectModel:
+        a, b, z0 = self.axial_sigma
+        return KinectModel(
+            min_range=self.min_range,
+            max_range=self.max_range,
+            axial_a=a,
+            axial_b=b,
+            axial_z0=z0,
+            axial_angle_coeff=self.axial_angle_coeff,
+            lateral_px=self.lateral_px,
+            lateral_angle_coeff=self.lateral_angle_coeff,
+            quantise=self.quantise,
+            projector_offset_m=self.projector_offset_m,
+            max_incidence_deg=self.max_incidence_deg,
+            min_reflectivity=self.min_reflectivity,
+            edge_dropout=self.edge_dropout,
+        )
+
+    def intrinsics(self) -> CameraIntrinsics:
+        full = CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, 640, 480)
+        return full if self.width == 640 else full.scaled(self.width, self.height)
+
+
+class SimKinect(SimCamera):
+    """Simulated Kinect v1: depth (structured-light model) and a registered colour image, 30 Hz."""
+
+    Params: ClassVar[type[BaseModel]] = KinectParams
+
+    def __init__(self, name: str, world: SimWorld, params: KinectParams | None = None, **kw: Any) -> None:
+        params = params or KinectParams()
+        spec = RenderSpec(params.intrinsics(), params.near_plane, params.far_plane)
+        super().__init__(
+            name,
+            world,
+            spec,
+            params.rate_hz,
+            see_mount=params.see_mount,
+            seed_offset=params.seed_offset,
+            **kw,
+        )
+        self.params = params
+        self.model = params.model()
+        self.noise_model = KinectNoise(self.model, spec.intrinsics)
+        self.noise = params.noise
+
+    @classmethod
+    def build(cls, name: str, params: KinectParams, ctx: Any) -> SimKinect:
+        world = world_for(ctx)
+        parent, transform = _resolve_pose(ctx, name, world)
+        return cls(name, world, params, parent=parent, parent_T_camera=transform, clock=ctx.clock)
+
+    def _needs_segmentation(self) -> bool:
+        return (
+            self.noise
+            and self.model.min_reflectivity > 0
+            and self.world.scene.has_dark_bodies(self.model.min_reflectivity)
+        )
+
+    def _measure(self, render: RenderResult) -> tuple[NDArray[np.float32], None, NDArray[np.uint8]]:
+        if not self.noise:
+            return self.noise_model.exact(render.z), None, render.rgb
+        refl = None
+        if render.segmentation is not None:
+            refl = self.world.scene.reflectivity_image(render.segmentation)
+        return self.noise_model.apply(render.z, self.rng, refl), None, render.rgb
+
+
+# ------------------------------------------------------------------------------------------------
+# Time of flight
+# ------------------------------------------------------------------------------------------------
+
+
+class ToFParams(BaseModel):
+    """Parameters of the simulated time-of-flight camera (SwissRanger SR-3000/4000-like)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    noise: bool = Field(True, description="sensor model on; false = exact (wrapped) distances")
+    fx: float = Field(250.3, gt=0, description="focal length (px), published calibration")
+    fy: float = Field(250.3, gt=0, description="focal length (px)")
+    cx: float = Field(89.2, description="principal point (px), published calibration (grid centre 87.5)")
+    cy: float = Field(70.0, description="principal point (px), published calibration (grid centre 71.5)")
+    modulation_hz: float = Field(20e6, gt=0, description="modulation frequency: unambiguous range c/(2f)")
+    integration_time_s: float = Field(
+        0.008, gt=0, le=0.2, description="integration time (s): longer = less noise"
+    )
+    readout_s: float = Field(
+        0.025, ge=0, description="readout time (s): frame period = readout + integration"
+    )
+    sigma_ref_m: float = Field(
+        0.002, ge=0, description="distance noise at amplitude 1 and 8 ms integration (m)"
+    )
+    min_amplitude: float = Field(0.004, ge=0, description="no measurement below this normalised amplitude")
+    amplitude_gain: float = Field(1000.0, gt=0, description="amplitude image units at a = 1, 8 ms")
+    flying_pixels: bool = Field(True, description="mixed pixels at depth edges")
+    flying_jump_m: float = Field(0.05, gt=0, description="depth jump (m) that makes an edge pixel mixed")
+    near_plane: float = Field(0.1, gt=0, description="rendering near plane (m)")
+    far_plane: float = Field(30.0, gt=0, description="rendering far plane (m): beyond it nothing is seen")
+    see_mount: bool = Field(False, description="draw the carrying robot into the image")
+    seed_offset: int | None = Field(None, description="noise seed offset (default: from the device name)")
+
+    def model(self) -> ToFModel:
+        return ToFModel(
+            modulation_hz=self.modulation_hz,
+            integration_time_s=self.integration_time_s,
+            readout_s=self.readout_s,
+            sigma_ref_m=self.sigma_ref_m,
+            min_amplitude=self.min_amplitude,
+            amplitude_gain=self.amplitude_gain,
+            flying_pixels=self.flying_pixels,
+            flying_jump_m=self.flying_jump_m,
+        )
+
+    def intrinsics(self) -> CameraIntrinsics:
+        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, 176, 144)
+
+
+class SimToF(SimCamera):
+    """Simulated time-of-flight camera: 176x144 distance and amplitude images from one chip."""
+
+    Params: ClassVar[type[BaseModel]] = ToFParams
+
+    def __init__(self, name: str, world: SimWorld, params: ToFParams | None = None, **kw: Any) -> None:
+        params = params or ToFParams()
+        self.model = params.model()
+        spec = RenderSpec(params.intrinsics(), params.near_plane, params.far_plane)
+        super().__init__(
+            name,
+            world,
+            spec,
+            1.0 / self.model.frame_period,
+            see_mount=params.see_mount,
+            seed_offset=params.seed_offset,
+            **kw,
+        )
+        self.params = params
+        self.noise_model = ToFNoise(self.model, spec.intrinsics)
+        self.noise = params.noise
+
+    @classmethod
+    def build(cls, name: str, params: ToFParams, ctx: Any) -> SimToF:
+        world = world_for(ctx)
+        parent, transform = _resolve_pose(ctx, name, world)
+        return cls(name, world, params, parent=parent, parent_T_camera=transform, clock=ctx.clock)
+
+    def _needs_segmentation(self) -> bool:
+        return True
+
+    def _measure(self, render: RenderResult) -> tuple[NDArray[np.float32], NDArray[np.float32], None]:
+        assert render.segmentation is not None
+        refl = self.world.scene.reflectivity_image(render.segmentation)
+        z, amp = self.noise_model.measure(render.z, refl, self.rng, noise=self.noise)
+        return z, amp, None

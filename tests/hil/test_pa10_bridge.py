@@ -1,0 +1,461 @@
+"""PA-10 UDP bridge: the client Arm against the bridge server on 127.0.0.1, with the pybullet PA-10
+(``sim.pa10`` from configs/pa10_bridge_sim.yaml) or a kinematic arm behind it.
+
+Real sockets and real time (each test a few seconds at most). The lossy-link test injects 10 %
+loss, 10 % duplication and 10 % reordering in both directions with a socket wrapper. The server's
+rules (sessions, stale commands, timeouts) are also tested in lockstep through its pure core.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hal.clock import SimClock
+from hal.config import load_rig
+from hal.drivers import pa10_protocol as pp
+from hal.drivers.pa10_backend import ArmBackend, PA10Backend
+from hal.drivers.pa10_client import PA10UdpArm
+from hal.errors import DeviceFault, DeviceTimeout
+from hal.interfaces import LifecycleState
+from hal.kinematics import make_transform, so3_log, twist_matrix
+from hal.rig import build_rig
+from hal.robot_models import pa10
+from hal.types import Frame, Twist
+from sim_backends.peers.kinematic_arm import KinematicArm
+from sim_backends.peers.pa10_server import PA10BridgeServer
+
+pytestmark = pytest.mark.hil
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+Q0 = [0.0, 0.5, 0.0, 1.2, 0.0, 0.8, 0.0]
+#: Seed 003, equation (3): the camera-to-end-effector twist matrix T_EC, translations in mm.
+SEED_T_EC_MM = np.array(
+    [
+        [0, 0, 1, 0, -155, 0],
+        [-1, 0, 0, 0, -15, 0],
+        [0, -1, 0, 15, 0, -155],
+        [0, 0, 0, 0, 0, 1],
+        [0, 0, 0, -1, 0, 0],
+        [0, 0, 0, 0, -1, 0],
+    ],
+    dtype=float,
+)
+
+
+class LossySocket:
+    """A UDP socket whose ``sendto`` drops, duplicates and reorders datagrams (seeded)."""
+
+    def __init__(
+        self, sock: socket.socket, loss: float = 0.0, dup: float = 0.0, reorder: float = 0.0, seed: int = 0
+    ) -> None:
+        self._sock = sock
+        self.loss, self.dup, self.reorder = loss, dup, reorder
+        self._rng = np.random.default_rng(seed)
+        self._held: tuple[bytes, Any] | None = None
+        self._lock = threading.Lock()
+        self.silent = False
+        self.stats = {"sent": 0, "dropped": 0, "duplicated": 0, "reordered": 0}
+
+    def sendto(self, data: bytes, addr: Any) -> int:
+        with self._lock:
+            if self.silent:
+                return len(data)
+            out: list[tuple[bytes, Any]] = []
+            if self._rng.random() < self.loss:
+                self.stats["dropped"] += 1
+            else:
+                out.append((data, addr))
+                if self._rng.random() < self.dup:
+                    out.append((data, addr))
+                    self.stats["duplicated"] += 1
+            if self._held is not None:  # a held datagram goes out after a newer one: reordered
+                out.append(self._held)
+                self._held = None
+            elif out and self._rng.random() < self.reorder:
+                self._held = out.pop(0)
+                self.stats["reordered"] += 1
+            for d, a in out:
+                self._sock.sendto(d, a)
+                self.stats["sent"] += 1
+        return len(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._sock, name)
+
+
+def _udp() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _sim_pa10() -> tuple[Any, Any]:
+    pytest.importorskip("pybullet")
+    rig = build_rig(load_rig(CONFIGS / "pa10_bridge_sim.yaml"))
+    return rig, rig["arm"]
+
+
+def _client(server: PA10BridgeServer, sock: Any = None, **kw: Any) -> PA10UdpArm:
+    host, port = server.address
+    return PA10UdpArm("pa10", PA10UdpArm.Params(host=host, port=port, **kw), sock=sock)
+
+
+def _wait(pred: Any, timeout: float, period: float = 0.002) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(period)
+    return bool(pred())
+
+
+def _true_flange(backend: ArmBackend) -> np.ndarray:
+    with backend.lock:
+        return backend.arm.model.forward(backend.arm.joint_state().position)
+
+
+def test_end_effector_velocity_over_udp_moves_the_simulated_arm() -> None:
+    rig, sim_arm = _sim_pa10()
+    backend = ArmBackend(sim_arm)
+    server = PA10BridgeServer(backend).start()
+    arm = _client(server)
+    try:
+        arm.connect()
+        arm.activate()
+        start = _true_flange(backend)
+        v = np.array([0.05, -0.03, 0.02])
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:
+            arm.set_twist(Twist(np.concatenate([v, np.zeros(3)]), Frame.BASE))
+            time.sleep(0.02)
+        elapsed = time.monotonic() - t0
+        arm.stop()
+        time.sleep(0.15)
+        end = _true_flange(backend)
+        moved = end[:3, 3] - start[:3, 3]
+        # the arm moved as commanded (within 10 % of |v| T; first-order joint lag 0.02 s)
+        assert np.linalg.norm(moved - v * elapsed) < 0.1 * np.linalg.norm(v) * elapsed, moved
+        angle = np.linalg.norm(so3_log(start[:3, :3].T @ end[:3, :3]))
+        assert angle < math.radians(1.0)
+        # the client's view (the state stream) agrees with the simulated arm
+        assert np.allclose(arm.end_effector_pose().matrix, end, atol=2e-3)
+        assert server.counters["commands"] > 30 and server.counters.get("bad_datagrams", 0) == 0
+    finally:
+        arm.close()
+        server.stop()
+        rig.close()
+
+
+def test_camera_frame_twist_with_the_seed_hand_eye_transform() -> None:
+    """Seed 003 eq. (3): e_T_c whose twist matrix is T_EC; a camera twist along the optical axis."""
+    e_T_c = make_transform(np.array([-0.015, 0.155, 0.0]), np.zeros(3))
+    e_T_c[:3, :3] = SEED_T_EC_MM[:3, :3]
+    expected = SEED_T_EC_MM.copy()
+    expected[:3, 3:] /= 1000.0
+    assert np.allclose(twist_matrix(e_T_c), expected)
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    server = PA10BridgeServer(backend).start()
+    arm = _client(server)
+    arm.set_camera_mount(e_T_c)
+    try:
+        with arm:
+            c0 = arm.camera_pose().matrix.copy()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.8:
+                arm.set_twist(Twist(np.array([0.0, 0.0, 0.04, 0.0, 0.0, 0.0]), Frame.CAMERA))
+                time.sleep(0.02)
+            elapsed = time.monotonic() - t0
+            arm.stop()
+            time.sleep(0.05)
+            c1 = arm.camera_pose().matrix
+            moved = c1[:3, 3] - c0[:3, 3]
+            along = moved @ c0[:3, 2]
+            assert along == pytest.approx(0.04 * elapsed, rel=0.1)
+            assert np.linalg.norm(moved - along * c0[:3, 2]) < 0.1 * along
+    finally:
+        server.stop()
+
+
+def test_joint_velocity_over_udp() -> None:
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    server = PA10BridgeServer(backend).start()
+    try:
+        with _client(server) as arm:
+            qd = np.array([0.1, -0.05, 0.08, 0.1, -0.1, 0.05, 0.2])
+            q0 = arm.joint_state().position
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.5:
+                arm.set_joint_velocity(qd)
+                time.sleep(0.02)
+            elapsed = time.monotonic() - t0
+            arm.stop()
+            time.sleep(0.05)
+            assert np.allclose(arm.joint_state().position - q0, qd * elapsed, rtol=0.1, atol=0.005)
+    finally:
+        server.stop()
+
+
+def test_servo_converges_through_a_lossy_reordering_link() -> None:
+    """10 % loss, 10 % duplication, 10 % reordering both ways: a P-law twist servo still converges."""
+    rig, sim_arm = _sim_pa10()
+    backend = ArmBackend(sim_arm)
+    server_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=1)
+    client_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=2)
+    server = PA10BridgeServer(backend, sock=server_sock).start()
+    arm = _client(server, sock=client_sock)
+    try:
+        with arm:
+            b_T_e = arm.end_effector_pose().matrix
+            target = b_T_e @ make_transform(np.array([0.06, -0.04, 0.05]), np.radians([6.0, -5.0, 8.0]))
+            gain, converged = 2.0, False
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 4.5:
+                cur = arm.end_effector_pose().matrix
+                e_p = target[:3, 3] - cur[:3, 3]
+                e_w = so3_log(target[:3, :3] @ cur[:3, :3].T)  # rotation error in the base frame
+                if np.linalg.norm(e_p) < 0.002 and np.linalg.norm(e_w) < math.radians(0.5):
+                    converged = True
+                    break
+                arm.set_twist(Twist(gain * np.concatenate([e_p, e_w]), Frame.BASE))
+                time.sleep(0.02)
+            arm.stop()
+            assert converged, (np.linalg.norm(e_p), np.degrees(np.linalg.norm(e_w)))
+            truth = _true_flange(backend)
+            assert np.linalg.norm(truth[:3, 3] - target[:3, 3]) < 0.004
+            assert arm.health().state == LifecycleState.ACTIVE  # no spurious heartbeat timeout
+        # the link really was lossy, and both ends dropped what was stale
+        for stats in (client_sock.stats, server_sock.stats):
+            assert stats["dropped"] >= 5 and stats["duplicated"] >= 5 and stats["reordered"] >= 5, stats
+        assert server.counters["stale_commands"] > 0
+        assert arm.counters["stale_states"] > 0
+        assert server.counters.get("heartbeat_timeouts", 0) == 0
+    finally:
+        server.stop()
+        rig.close()
+
+
+def test_heartbeat_loss_stops_the_arm_within_100ms() -> None:
+    rig, sim_arm = _sim_pa10()
+    backend = ArmBackend(sim_arm)
+    server = PA10BridgeServer(backend).start()
+    client_sock = LossySocket(_udp())
+    arm = _client(server, sock=client_sock)
+    try:
+        arm.connect()
+        arm.activate()
+        for _ in range(20):
+            arm.set_joint_velocity([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            time.sleep(0.01)
+        t_silent = time.monotonic()
+        client_sock.silent = True  # the link dies: no heartbeat, no command reaches the server
+        assert _wait(lambda: server.session is not None and not server.session.enabled, 0.5, 0.001)
+        detected = time.monotonic() - t_silent
+        assert detected < 0.1, detected
+        with backend.lock:
+            commanded = np.array(sim_arm.joints.u)  # the simulated arm's velocity command
+        assert np.allclose(commanded, 0.0)
+        assert _wait(lambda: abs(backend.joint_state()[1][0]) < 1e-3, 0.3)  # and it came to rest
+        assert server.counters["heartbeat_timeouts"] == 1
+        # the client learns it from the server (ERROR HEARTBEAT_TIMEOUT) as a typed timeout
+        assert _wait(lambda: arm.fault is not None, 0.5)
+        assert isinstance(arm.fault, DeviceTimeout)
+        with pytest.raises(DeviceTimeout):
+            arm.joint_state()
+        # once the link is back, recover() + activate() resume
+        client_sock.silent = False
+        arm.recover()
+        arm.activate()
+        assert server.session.enabled
+    finally:
+        arm.close()
+        server.stop()
+        rig.close()
+
+
+def test_server_gone_is_a_typed_timeout_on_the_client() -> None:
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    server = PA10BridgeServer(backend).start()
+    arm = _client(server)
+    try:
+        arm.connect()
+        arm.activate()
+        t0 = time.monotonic()
+        server.stop()
+        assert _wait(lambda: arm.fault is not None, 0.5, 0.001)
+        assert time.monotonic() - t0 < 0.2  # state timeout 100 ms
+        assert isinstance(arm.fault, DeviceTimeout)
+        with pytest.raises(DeviceTimeout):
+            arm.joint_state()
+    finally:
+        arm.close()
+
+
+def test_connect_to_nothing_is_a_typed_timeout() -> None:
+    free = _udp()
+    port = free.getsockname()[1]
+    free.close()
+    arm = PA10UdpArm("pa10", PA10UdpArm.Params(port=port, connect_timeout_s=0.2))
+    with pytest.raises(DeviceTimeout, match="pa10-bridge"):
+        arm.connect()
+    arm.close()
+
+
+def test_a_second_client_is_refused_while_the_first_is_live() -> None:
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    server = PA10BridgeServer(backend).start()
+    try:
+        with _client(server):
+            other = _client(server)
+            with pytest.raises(DeviceFault, match="BUSY"):
+                other.connect()
+            other.close()
+    finally:
+        server.stop()
+
+
+# -- the server's rules in lockstep (pure core: handle / tick with chosen times) ----------------
+CLIENT = ("127.0.0.1", 40000)
+
+
+def _lockstep_server(**kw: Any) -> tuple[PA10BridgeServer, KinematicArm, SimClock]:
+    clock = SimClock()
+    karm = KinematicArm("pa10", pa10(), clock=clock, q0=Q0)
+    return PA10BridgeServer(ArmBackend(karm), **kw), karm, clock
+
+
+def _replies(out: list[tuple[bytes, Any]]) -> list[pp.Message]:
+    return [pp.decode(d).message for d, _ in out]
+
+
+def _open(server: PA10BridgeServer, t: float = 0.0) -> None:
+    assert isinstance(_replies(server.handle(pp.encode(pp.Hello(session=7), 1), CLIENT, t))[0], pp.Version)
+    server.handle(pp.encode(pp.Enable(True), 2), CLIENT, t)
+    assert server.session is not None and server.session.enabled
+
+
+def test_stale_duplicate_and_reordered_commands_are_dropped() -> None:
+    server, karm, _ = _lockstep_server()
+    _open(server)
+    a, b = (0.1,) * 7, (0.2,) * 7
+
+    def send(msg: pp.Message, seq: int) -> pp.ErrorCode:
+        out = _replies(server.handle(pp.encode(msg, seq, flags=pp.Flags.ACK_REQUESTED), CLIENT, 0.01))
+        return next(m.code for m in out if isinstance(m, pp.Ack))
+
+    assert send(pp.JointVelocity(a), 10) == pp.ErrorCode.OK
+    assert np.allclose(karm._qd, 0.1)
+    assert send(pp.JointVelocity(b), 10) == pp.ErrorCode.STALE  # duplicate
+    assert send(pp.JointVelocity(b), 9) == pp.ErrorCode.STALE  # late (reordered)
+    assert np.allclose(karm._qd, 0.1)
+    assert send(pp.JointVelocity(b), 12) == pp.ErrorCode.OK
+    assert np.allclose(karm._qd, 0.2)
+    assert send(pp.Stop(), 11) == pp.ErrorCode.OK  # an old STOP still stops
+    assert np.allclose(karm._qd, 0.0)
+    assert send(pp.JointVelocity(a), 11) == pp.ErrorCode.STALE
+    assert np.allclose(karm._qd, 0.0)
+    assert server.counters["stale_commands"] == 3
+    # sequence numbers wrap around (serial-number arithmetic)
+    assert pp.seq_newer(3, pp.SEQ_MOD - 2) and not pp.seq_newer(pp.SEQ_MOD - 2, 3)
+
+
+def test_heartbeat_and_command_timeouts_in_lockstep() -> None:
+    server, karm, _ = _lockstep_server(heartbeat_timeout_s=0.075, command_timeout_s=0.1)
+    _open(server)
+    server.handle(pp.encode(pp.JointVelocity((0.1,) * 7), 3), CLIENT, 0.0)
+    assert server.tick(0.05) == [] and np.allclose(karm._qd, 0.1)
+    out = _replies(server.tick(0.08))  # 80 ms without any datagram
+    assert np.allclose(karm._qd, 0.0)
+    assert any(isinstance(m, pp.Error) and m.code == pp.ErrorCode.HEARTBEAT_TIMEOUT for m in out)
+    # motion stays refused until a new ENABLE
+    out = _replies(server.handle(pp.encode(pp.JointVelocity((0.1,) * 7), 4), CLIENT, 0.09))
+    assert any(isinstance(m, pp.Error) and m.code == pp.ErrorCode.NOT_ENABLED for m in out)
+    assert np.allclose(karm._qd, 0.0)
+    server.handle(pp.encode(pp.Enable(True), 5), CLIENT, 0.1)
+    server.handle(pp.encode(pp.JointVelocity((0.1,) * 7), 6), CLIENT, 0.1)
+    # heartbeats keep the session alive, but without commands the arm is stopped after 100 ms
+    for k in range(1, 12):
+        t = 0.1 + 0.01 * k
+        server.handle(pp.encode(pp.Heartbeat(), 6 + k), CLIENT, t)
+        server.tick(t)
+    assert np.allclose(karm._qd, 0.0) and server.counters["command_timeouts"] == 1
+    assert server.session.enabled
+
+
+def test_sessions_versions_and_strangers() -> None:
+    server, _, _ = _lockstep_server(session_timeout_s=1.0)
+    other = ("127.0.0.1", 40001)
+    # a command before HELLO
+    assert (
+        _replies(server.handle(pp.encode(pp.Heartbeat(), 1), CLIENT, 0.0))[0].code == pp.ErrorCode.NO_SESSION
+    )
+    # a client speaking only versions 2..3
+    out = _replies(server.handle(pp.encode(pp.Hello(2, 3, 1), 1), CLIENT, 0.0))
+    assert out[0].code == pp.ErrorCode.BAD_VERSION
+    # a datagram of another version entirely
+    raw = bytearray(pp.encode(pp.Heartbeat(), 1))
+    raw[4] = 2
+    assert _replies(server.handle(bytes(raw), CLIENT, 0.0))[0].code == pp.ErrorCode.BAD_VERSION
+    _open(server, 0.0)
+    assert _replies(server.handle(pp.encode(pp.Hello(session=9), 1), other, 0.5))[0].code == pp.ErrorCode.BUSY
+    # the first client went quiet long ago: the second takes over (and the arm was stopped)
+    assert isinstance(_replies(server.handle(pp.encode(pp.Hello(session=9), 1), other, 2.0))[0], pp.Version)
+    assert server.session.addr == other and not server.session.enabled
+    # server -> client messages sent to the server are refused
+    out = _replies(server.handle(pp.encode(pp.Ack(1, 1), 2), other, 2.0))
+    assert out[0].code == pp.ErrorCode.UNSUPPORTED
+
+
+def test_bridge_command_line_serves_a_client() -> None:
+    from tools.cli import main
+
+    free = _udp()
+    port = free.getsockname()[1]
+    free.close()
+    result: list[int] = []
+    thread = threading.Thread(
+        target=lambda: result.append(
+            main(["pa10-bridge", "--kinematic", "--port", str(port), "--duration", "3"])
+        ),
+        daemon=True,
+    )
+    thread.start()
+    arm = PA10UdpArm("pa10", PA10UdpArm.Params(port=port, connect_timeout_s=5.0))  # HELLO until it is up
+    try:
+        arm.connect()
+        arm.activate()
+        q0 = arm.joint_state().position
+        for _ in range(20):
+            arm.set_joint_velocity([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+            time.sleep(0.01)
+        assert arm.joint_state().position[6] > q0[6] + 0.02
+    finally:
+        arm.close()
+    thread.join(5.0)
+    assert result == [0]
+
+
+def test_vendor_adapter_protocol_is_what_the_server_needs() -> None:
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    assert isinstance(backend, PA10Backend)
+    assert not isinstance(object(), PA10Backend)
+
+
+def test_arm_conformance() -> None:
+    backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
+    server = PA10BridgeServer(backend).start()
+    try:
+
+        def factory() -> PA10UdpArm:
+            return _client(server)
+
+        check_arm(factory)
+    finally:
+        server.stop()

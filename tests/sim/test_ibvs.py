@@ -1,0 +1,234 @@
+"""Seed 003 in simulation: the PA-10 with a Kinect servoing on four marks from the paper's start.
+
+The rigs are configs/pa10_kinect_ibvs_sim.yaml (direct) and configs/pa10_kinect_ibvs.yaml (through
+the UDP bridge), run at 320x240 for speed (the paper's pixels scaled with the intrinsics) except
+one run at 640x480. Sensor noise is on (Kinect depth model). The marks are put where the scenario
+wants them (controllers/ibvs_scenario.py) by moving the scene's mark objects before the run.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("pybullet")
+
+from controllers.base import StepStatus
+from controllers.ibvs_app import IbvsApp, IbvsParams, compare, run_experiment
+from controllers.ibvs_scenario import IbvsScenario
+from hal.config import RigConfig, parse_rig
+from hal.registry import controllers
+from hal.rig import Rig
+
+ROOT = Path(__file__).resolve().parents[2]
+RIG_SIM = ROOT / "configs" / "pa10_kinect_ibvs_sim.yaml"
+RIG_UDP = ROOT / "configs" / "pa10_kinect_ibvs.yaml"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _registered() -> None:
+    if "ibvs_points" not in controllers:
+        controllers.register("ibvs_points", IbvsApp)
+
+
+def rig_config(path: Path, width: int = 320, **params: Any) -> RigConfig:
+    data = yaml.safe_load(path.read_text())
+    data["devices"]["camera"]["params"].update(width=width, height=width * 3 // 4)
+    data["controller"]["params"].update(params)
+    return parse_rig(data, str(path))
+
+
+def place_marks(rig: Rig, scenario: IbvsScenario) -> None:
+    """Move the scene's four marks (2 mm discs, top face on the board) to the scenario's centres."""
+    from sim_backends.scenes import pose
+
+    scene = rig.resource("sim.world").scene
+    for i, centre in enumerate(scenario.world_P_marks):
+        scene.move_object(f"mark{i}", pose(centre - np.array([0.0, 0.0, 0.001])))
+
+
+@pytest.fixture(scope="module")
+def three_runs(tmp_path_factory) -> tuple[dict, Path]:
+    out = tmp_path_factory.mktemp("ibvs_compare")
+    config = rig_config(RIG_SIM, period_s=0.15)  # the paper's gain 0.5; its loop took ~0.11 s
+    params = IbvsApp.params_from(config, str(RIG_SIM))
+    return compare(config, params, out, str(RIG_SIM), prepare=place_marks), out
+
+
+def test_the_rigs_reproduce_the_paper_images(three_runs) -> None:
+    outcomes, _ = three_runs
+    for o in outcomes.values():
+        s = o.summary
+        # images at the goal and at the start show the paper's pixels (eq. 4, scaled to 320x240)
+        assert s["goal_vs_paper_px"] < 1.0
+        assert s["start_vs_paper_px"] < 1.0
+        assert s["start_feature_error_px"] > 80.0
+        np.testing.assert_allclose(s["desired_depths_m"], 0.85, atol=0.01)  # Kinect median per mark
+
+
+@pytest.mark.parametrize("choice", ["desired", "current", "mean"])
+def test_every_depth_choice_converges_from_the_paper_start(three_runs, choice: str) -> None:
+    outcomes, out = three_runs
+    s = outcomes[choice].summary
+    assert s["converged"], s["reason"]
+    assert s["final_feature_error_px"] < 1.0
+    assert s["last_status"] == StepStatus.CONVERGED.value
+    assert s["frames_with_lost_marks"] == 0
+    assert s["final_translation_error_m"] < 0.005 and s["final_rotation_error_deg"] < 0.5
+    written = json.loads((out / choice / "result.json").read_text())
+    for key in (
+        "converged",
+        "iterations",
+        "final_feature_error_px",
+        "max_image_path_deviation_px",
+        "cartesian_path_length_m",
+    ):
+        assert written[key] == s[key]
+    for plot in ("image_trajectories.png", "end_effector_path.png", "error_velocity.png"):
+        assert (out / choice / plot).stat().st_size > 10_000
+
+
+def test_measured_depth_gives_straighter_image_paths(three_runs) -> None:
+    """Section 4: with the depth of each feature the image paths are straight lines (4.2), not
+    with the depth fixed at the goal (4.1); the mean matrix lies between (4.3)."""
+    outcomes, out = three_runs
+    dev = {k: o.summary["max_image_path_deviation_px"] for k, o in outcomes.items()}
+    assert dev["current"] < 1.0  # at 320x240, with Kinect noise
+    assert dev["desired"] > 4.0 * dev["current"]
+    assert dev["current"] < dev["mean"] < dev["desired"]
+    report = (out / "compare.md").read_text()
+    assert "| image path deviation (px) |" in report
+    assert "straighter image paths than the fixed desired depth (4.2 vs 4.1): confirmed" in report
+    assert (out / "compare_image_trajectories.png").stat().st_size > 10_000
+
+
+def test_cartesian_paths_against_the_paper(three_runs) -> None:
+    """What the simulation says of the paper's Cartesian claims (reported, see compare.md).
+
+    Paper 4.2: the end-effector path with measured depth is less straight than with the depth at
+    the goal; 4.3: the mean matrix improves on it. Here the mean matrix gives the straightest
+    end-effector path (confirmed), but measured and desired depth deviate about equally from the
+    straight line (~28 mm each: the paper's 4.2 remark is not reproduced); every path stays within a
+    few cm of the straight line and within 10 % of its length.
+    """
+    outcomes, _ = three_runs
+    dev = {k: o.summary["end_effector_max_deviation_from_line_m"] for k, o in outcomes.items()}
+    length = {k: o.summary["cartesian_path_length_m"] for k, o in outcomes.items()}
+    straight = outcomes["current"].summary["end_effector_straight_distance_m"]
+    assert dev["mean"] < 0.8 * dev["current"] and dev["mean"] < 0.8 * dev["desired"]
+    assert all(0.05 > d > 0.005 for d in dev.values())
+    assert all(straight < v < 1.1 * straight for v in length.values())
+
+
+def test_converges_at_640x480() -> None:
+    # lambda 2 instead of 0.5 for a shorter test: a quarter of the iterations (renders at 640x480)
+    config = rig_config(RIG_SIM, width=640, period_s=0.1, gain=2.0)
+    params = IbvsApp.params_from(config, str(RIG_SIM), depth="current")
+    s = run_experiment(config, params, None, str(RIG_SIM), prepare=place_marks).summary
+    assert s["resolution"] == [640, 480]
+    assert s["goal_vs_paper_px"] < 2.0 and s["start_vs_paper_px"] < 2.0
+    assert s["converged"] and s["final_feature_error_px"] < 1.0
+    assert s["max_image_path_deviation_px"] < 2.0
+
+
+def test_hidden_mark_stops_the_arm_then_servoing_resumes() -> None:
+    """A sheet slid over mark 3 mid-run: FEATURE_LOST, zero velocity, the arm stops and stays."""
+    from sim_backends.scenes import Box, pose
+
+    config = rig_config(RIG_SIM, period_s=0.1, max_iterations=40)
+    params: IbvsParams = IbvsApp.params_from(config, str(RIG_SIM), depth="current")
+    state: dict[str, Any] = {}
+
+    def prepare(rig: Rig, scenario: IbvsScenario) -> None:
+        place_marks(rig, scenario)
+        state["scene"] = rig.resource("sim.world").scene
+        state["arm"] = rig["arm"]
+        state["mark"] = scenario.world_P_marks[2]
+
+    cam_positions: list[np.ndarray] = []
+
+    def on_step(rec, out, frame) -> None:
+        cam_positions.append(state["arm"].camera_pose().translation.copy())
+        if rec.iteration == 10:  # a white sheet 10 cm above the mark
+            state["scene"].add_object(
+                "sheet", Box((0.04, 0.04, 0.001)), pose(state["mark"] + [0, 0, 0.1]), "white_paper"
+            )
+        if rec.iteration == 25:
+            state["scene"].remove_object("sheet")
+
+    outcome = run_experiment(config, params, None, str(RIG_SIM), on_step=on_step, prepare=prepare)
+    status = outcome.trajectory.status
+    twists = np.array(outcome.trajectory.camera_twist)
+    qd = np.array(outcome.trajectory.joint_velocity)
+    assert status[:11] == ["ok"] * 11
+    assert status[11:26] == [StepStatus.FEATURE_LOST.value] * 15
+    assert not np.any(twists[11:26]) and not np.any(qd[11:26])
+    cams = np.array(cam_positions)
+    moving_speed = np.linalg.norm(cams[10] - cams[9]) / 0.1
+    assert moving_speed > 0.01  # it was moving before the sheet came
+    # stopped within one period (first-order joints, 20 ms), then no motion at all while hidden
+    assert np.linalg.norm(cams[12] - cams[11]) < 0.2 * moving_speed * 0.1
+    assert np.linalg.norm(cams[25] - cams[12]) < 1e-4
+    # the sheet gone, tracking resumes where it was lost and the error keeps falling smoothly
+    assert status[26:] == ["ok"] * (len(status) - 26)
+    err = np.array(outcome.trajectory.error_px).max(axis=1)
+    assert err[-1] < err[10] < err[0]
+    assert np.all(np.abs(twists[26:, :3]).max(axis=1) <= np.abs(twists[:11, :3]).max() + 1e-9)
+    assert outcome.summary["frames_with_lost_marks"] == 15
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_converges_through_the_udp_bridge() -> None:
+    """The same task with the PA-10 behind the UDP bridge (real client, real server, wall time)."""
+    data = yaml.safe_load(RIG_UDP.read_text())
+    data["devices"]["camera"]["params"].update(width=320, height=240)
+    data["devices"]["arm"]["params"]["port"] = _free_udp_port()
+    data["controller"]["params"].update(gain=1.5, period_s=0.1)  # real time: keep the test short
+    config = parse_rig(data, str(RIG_UDP))
+    params = IbvsApp.params_from(config, str(RIG_UDP), depth="current")
+    seen: dict[str, Any] = {}
+
+    def prepare(rig: Rig, scenario: IbvsScenario) -> None:
+        place_marks(rig, scenario)
+        seen["client"] = rig["arm"]
+
+    s = run_experiment(config, params, None, str(RIG_UDP), prepare=prepare).summary
+    assert s["converged"], s["reason"]
+    assert s["final_feature_error_px"] < 1.0
+    assert s["max_image_path_deviation_px"] < 1.5
+    client = seen["client"]
+    assert type(client).__name__ == "PA10UdpArm"
+    assert client.health().counters["datagrams_out"] > s["iterations"]
+
+
+def test_command_line_options_and_parameters() -> None:
+    """`depthservo run RIG --depth/--compare/--gain`: options parse; bad parameters name their key."""
+    import argparse
+
+    from hal.errors import ConfigError
+
+    parser = argparse.ArgumentParser()
+    IbvsApp.add_arguments(parser)
+    args = parser.parse_args(["--depth", "mean", "--compare", "--gain", "0.7"])
+    assert args.depth == "mean" and args.compare and args.gain == 0.7
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--depth", "guess"])
+    config = rig_config(RIG_UDP)
+    params = IbvsApp.params_from(config, str(RIG_UDP), depth=args.depth, gain=args.gain)
+    assert params.depth.value == "mean" and params.gain == 0.7 and params.bridge.serve == "pa10_sim"
+    assert IbvsApp.roles == {"camera": "depth_camera", "arm": "arm"}
+    with pytest.raises(ConfigError, match=r"controller\.params\.gain"):
+        IbvsApp.params_from(config, str(RIG_UDP), gain=-1.0)
+    with pytest.raises(ConfigError, match=r"controller\.params"):
+        rig_config(RIG_SIM, depth_guess=1)

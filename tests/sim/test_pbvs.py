@@ -1,0 +1,188 @@
+"""Seed 002 in simulation: PBVS sphere tracking with the ToF camera on the PW70 pan-tilt.
+
+Rigs: configs/pantilt_tof_tracking_sim.yaml (the pybullet pan-tilt commanded directly, lockstep
+time) and configs/pantilt_tof_tracking.yaml (the PowerCube CAN driver against simulated modules
+on a python-can virtual bus, wall time). The sphere starts at pan and tilt offsets of -20 deg,
+1.2 m away (scene sphere_pole); ToF noise, flying pixels and wrap-around are on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("pybullet")
+
+from controllers.pbvs_app import PbvsTrackingApp, serve_simulated_modules, with_moving_sphere
+from controllers.sphere_detection import SphereDetector
+from hal.config import RigConfig, parse_rig
+from hal.registry import backends, controllers
+from hal.rig import Rig, build_rig
+
+ROOT = Path(__file__).resolve().parents[2]
+RIG_SIM = ROOT / "configs" / "pantilt_tof_tracking_sim.yaml"
+RIG_CAN = ROOT / "configs" / "pantilt_tof_tracking.yaml"
+BAND = 0.02  # rad, the paper's hold band
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _registered() -> None:
+    if "pbvs_tracking" not in controllers:
+        controllers.register("pbvs_tracking", PbvsTrackingApp)
+
+
+def rig_config(path: Path, scene: dict[str, Any] | None = None, **params: Any) -> RigConfig:
+    data = yaml.safe_load(path.read_text())
+    data["simulation"]["options"].update(scene or {})
+    data["controller"]["params"].update(params)
+    if "pan_tilt_sim" in data["devices"]:  # a bus of its own for every CAN test
+        channel = f"pbvs-{uuid.uuid4().hex[:8]}"
+        data["devices"]["pan_tilt"]["params"]["channel"] = channel
+        data["controller"]["params"]["simulated_modules"]["channel"] = channel
+    return parse_rig(data, str(path))
+
+
+def app_for(config: RigConfig) -> PbvsTrackingApp:
+    assert config.controller is not None
+    return PbvsTrackingApp(PbvsTrackingApp.Params.model_validate(config.controller.params))
+
+
+def true_pixel(rig: Rig) -> tuple[float, float]:
+    """Where the sphere centre projects in the camera now (ground truth)."""
+    cam = rig["camera"]
+    w_T_c = cam.true_pose().matrix
+    p_w = rig.resource("sim.world").scene.objects["sphere"].position
+    p_c = w_T_c[:3, :3].T @ (p_w - w_T_c[:3, 3])
+    k = cam.intrinsics
+    return k.fx * p_c[0] / p_c[2] + k.cx, k.fy * p_c[1] / p_c[2] + k.cy
+
+
+def test_regulates_the_paper_offsets_in_under_half_a_second() -> None:
+    """From -20/-20 deg: < 0.02 rad in < 1 s at >= 17.5 Hz (paper); we get ~0.33 s at 30.3 Hz."""
+    config = rig_config(RIG_SIM)
+    with build_rig(config) as rig:
+        result = app_for(config).run(rig)
+    assert result.initial_offsets_rad[0] == pytest.approx(math.radians(20), abs=0.02)
+    assert result.initial_offsets_rad[1] == pytest.approx(math.radians(20), abs=0.03)
+    assert result.converged and result.reason == "converged"
+    assert result.time_to_converge_s is not None and result.time_to_converge_s < 0.5
+    assert result.control_rate_hz >= 30.0  # the camera's 30.3 Hz, in lockstep time
+    assert result.overshoot_rad == 0.0  # no crossing beyond the hold band
+    assert result.detections == result.iterations
+    assert result.true_final_error_rad is not None and result.true_final_error_rad < BAND
+    # the unit turned right and down (negative pan and tilt) by about the offsets
+    last = result.steps[-1]
+    assert last.pan == pytest.approx(math.radians(-19), abs=math.radians(2.5))
+    assert last.tilt == pytest.approx(math.radians(-19), abs=math.radians(2.5))
+
+
+def test_tracks_a_sphere_moving_at_0_2_m_s() -> None:
+    config = rig_config(RIG_SIM, moving_duration_s=3.0)
+    config = with_moving_sphere(config, {"motion": "linear", "speed": 0.2, "span": 0.6})
+    with build_rig(config) as rig:
+        result = app_for(config).run(rig, moving=True)
+    assert result.time_to_converge_s is not None and result.time_to_converge_s < 0.5
+    assert result.detections >= 0.95 * result.iterations
+    # a proportional law lags by omega / k = (0.2 m/s / 1.2 m) / 7 = 0.024 rad
+    assert result.mean_tracking_error_rad is not None and result.mean_tracking_error_rad < 0.035
+    assert result.max_tracking_error_rad is not None and result.max_tracking_error_rad < 0.06
+    truth = [max(abs(s.true_delta_pan), abs(s.true_delta_tilt)) for s in result.steps if s.t > 0.5]
+    assert max(truth) < 0.06
+    assert result.steps[-1].pan - result.steps[0].pan > 0.3  # it followed the sphere to the left
+
+
+def test_scene_without_sphere_gives_no_detection_and_no_motion() -> None:
+    config = rig_config(RIG_SIM, duration_s=0.5)
+    with build_rig(config) as rig:
+        rig.resource("sim.world").scene.remove_object("sphere")
+        result = app_for(config).run(rig)
+        q = rig["pan_tilt"].joint_state().position
+    assert result.detections == 0 and not result.converged
+    assert {s.status for s in result.steps} == {"no_features"}
+    np.testing.assert_allclose(q, [0.0, 0.0], atol=1e-9)
+
+
+def test_half_hidden_sphere_is_found() -> None:
+    from sim_backends.scenes import Box
+
+    config = rig_config(RIG_SIM, {"distance": 0.8})
+    with build_rig(config) as rig:
+        rig["pan_tilt"].teleport([math.radians(-19.0), math.radians(-19.5)])
+        u, v = true_pixel(rig)
+        cam_T = rig["camera"].true_pose().matrix
+        p_w = rig.resource("sim.world").scene.objects["sphere"].position
+        eye = cam_T[:3, 3]
+        # a panel half-way to the sphere whose right edge runs through the line of sight to its centre
+        panel = np.eye(4)
+        panel[:3, :3] = cam_T[:3, :3]
+        panel[:3, 3] = eye + 0.5 * (p_w - eye) - 0.15 * cam_T[:3, 0]
+        rig.resource("sim.world").scene.add_object("panel", Box((0.15, 0.3, 0.005)), panel, "wood")
+        detector = SphereDetector()
+        frames = [rig["camera"].capture(sequence=i) for i in range(8)]
+        depth_at_left = frames[0].depth[round(v), round(u) - 3]
+    assert 0.0 < depth_at_left < 0.5  # the left half of the sphere is behind the panel
+    found = [detector.detect(f) for f in frames]
+    good = [d for d in found if d is not None and math.hypot(d.u - u, d.v - v) < 1.5]
+    assert len(good) >= 6
+
+
+def test_wrapped_distances_give_no_false_sphere() -> None:
+    """The back wall at 8 m (beyond the 7.5 m unambiguous range) is seen at ~0.5 m."""
+    config = rig_config(RIG_SIM, {"wall_distance": 8.0})
+    with build_rig(config) as rig:
+        rig["pan_tilt"].teleport([math.radians(-19.0), math.radians(-19.5)])
+        frames = [rig["camera"].capture(sequence=i) for i in range(6)]
+        u, v = true_pixel(rig)
+        rig.resource("sim.world").scene.remove_object("sphere")
+        rig["pan_tilt"].teleport([0.0, 0.1])  # looking at the wall, up from the floor
+        empty = [rig["camera"].capture(sequence=10 + i) for i in range(6)]
+    wrapped = empty[0].depth[10:40]
+    assert np.mean((wrapped > 0) & (wrapped < 1.5)) > 0.5  # really wrapped to a short distance
+    detector = SphereDetector()
+    assert all(detector.detect(f) is None for f in empty)
+    found = [detector.detect(f) for f in frames]
+    assert all(d is not None and math.hypot(d.u - u, d.v - v) < 1.5 for d in found)
+
+
+@pytest.mark.skipif("powercube.pantilt" not in backends, reason="the PowerCube CAN driver is missing")
+def test_regulates_through_the_powercube_can_driver() -> None:
+    """The same law through CAN frames (driver I/O at 100 Hz, simulated modules, wall time)."""
+    config = rig_config(RIG_CAN)
+    rig = build_rig(config)
+    params = PbvsTrackingApp.Params.model_validate(config.controller.params)
+    try:
+        with serve_simulated_modules(rig, params.simulated_modules) as runner:
+            rig.activate()
+            result = PbvsTrackingApp(params).run(rig)
+            driver = rig["pan_tilt"]
+            frames_in = driver.counters["frames_in"]
+            bad = driver.counters.get("bad_frames", 0)
+            module_commands = runner.peer.counters["frames_in"]
+    finally:
+        rig.close()
+    assert frames_in > 50 and bad == 0 and module_commands > 50  # it really went through CAN
+    assert result.converged
+    assert result.time_to_converge_s is not None and result.time_to_converge_s < 1.0  # the paper
+    # wall time on a shared machine: the paper's 17.5 Hz is reached when the machine is idle
+    assert result.control_rate_hz >= 10.0
+    assert result.true_final_error_rad is not None and result.true_final_error_rad < 1.5 * BAND
+
+
+def test_depthservo_run_writes_result_and_figures(tmp_path: Path) -> None:
+    from tools.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", str(RIG_SIM), "--out", str(out)]) == 0
+    summary = json.loads((out / "result.json").read_text())
+    assert summary["converged"] is True
+    assert summary["time_to_converge_s"] < 1.0 and summary["control_rate_hz"] >= 17.5
+    assert summary["final_error_rad"] < BAND * 1.5
+    for name in ("feature_trajectory.png", "cartesian_errors.png", "joint_angles.png", "trace.json"):
+        assert (out / name).stat().st_size > 1000

@@ -1,0 +1,162 @@
+"""``depthservo bench pbvs``: sphere detection + PBVS law per 176 x 144 ToF frame.
+
+The paper (seed 002) needed 57 ms per control step including acquisition (17.5 Hz); the goal
+here is <= 5 ms for detection + law. Frames come from :func:`synthetic_tof_frame`, an analytic
+ToF-like renderer (ray-sphere intersection, amplitude ~ albedo / d^2, noise ~ 1 / amplitude,
+flying pixels at depth edges, distance wrap-around at the unambiguous range), also used by the
+unit tests of the detector.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from controllers.pbvs import PanTiltPbvsLaw
+from hal.types import CameraIntrinsics, DepthFrame
+
+#: SR-3000-like ToF camera, 176 x 144, the published calibration fx ~ 250 (about 39 x 32 degrees).
+TOF_INTRINSICS = CameraIntrinsics(fx=250.3, fy=250.3, cx=87.5, cy=71.5, width=176, height=144)
+UNAMBIGUOUS_RANGE_M = 7.5
+
+
+@dataclass(frozen=True)
+class Disc:
+    """A flat disc facing the camera (a false target: right size, no spherical cap)."""
+
+    centre: tuple[float, float, float]
+    radius: float
+    albedo: float = 1.0
+
+
+@dataclass(frozen=True)
+class Box:
+    """An image-space rectangle (u0, v0, u1, v1) at a constant depth: an occluder or a panel."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+    depth: float
+    albedo: float = 1.0
+
+
+def synthetic_tof_frame(
+    intrinsics: CameraIntrinsics = TOF_INTRINSICS,
+    spheres: Sequence[tuple[ArrayLike, float]] = (),
+    background_depth: float | None = 3.0,
+    floor_height: float | None = None,
+    discs: Sequence[Disc] = (),
+    boxes: Sequence[Box] = (),
+    noise_at_1m: float = 0.005,
+    flying_probability: float = 0.5,
+    wrap_m: float | None = UNAMBIGUOUS_RANGE_M,
+    seed: int = 0,
+    timestamp: float = 0.0,
+) -> DepthFrame:
+    """Render a ToF-like depth + amplitude frame of spheres ((centre, radius), camera frame).
+
+    The scene: an optional fronto-parallel background at ``background_depth`` (None: no return),
+    an optional floor ``floor_height`` below the camera, spheres, flat ``discs`` and image-space
+    ``boxes`` (occluders), the nearest surface winning.
+
+    Amplitude = albedo / d^2 (d the radial distance, 1 at 1 m for albedo 1); depth noise sigma =
+    noise_at_1m / amplitude; flying pixels (a random mix of both sides) on a fraction of the pixels
+    at depth jumps > 0.1 m; the radial distance is taken modulo ``wrap_m`` (wrap-around).
+    """
+    rng = np.random.default_rng(seed)
+    xn, yn = intrinsics.normalised_grid()
+    ray2 = xn * xn + yn * yn + 1.0
+    z = np.full(intrinsics.shape, np.inf)
+    albedo = np.ones(intrinsics.shape)
+    if background_depth is not None:
+        z[:] = background_depth
+    if floor_height is not None:  # a floor plane floor_height below the camera (camera y down)
+        below = yn > 1e-6
+        z = np.where(below, np.minimum(z, floor_height / np.maximum(yn, 1e-6)), z)
+    for centre, radius in spheres:
+        c = np.asarray(centre, dtype=np.float64)
+        b = xn * c[0] + yn * c[1] + c[2]
+        disc = b * b - ray2 * (c @ c - radius * radius)
+        t = np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0.0))) / ray2, np.inf)
+        hit = (t > 0) & (t < z)
+        z[hit] = t[hit]
+        albedo[hit] = 1.0
+    for d in discs:
+        cx, cy, cz = d.centre
+        px, py = xn * cz - cx, yn * cz - cy
+        hit = (px * px + py * py <= d.radius**2) & (cz < z)
+        z[hit] = cz
+        albedo[hit] = d.albedo
+    for bx in boxes:
+        sl = (slice(bx.v0, bx.v1), slice(bx.u0, bx.u1))
+        sub = z[sl]
+        closer = bx.depth < sub
+        sub[closer] = bx.depth
+        albedo[sl][closer] = bx.albedo
+    finite = np.isfinite(z)
+    zz = np.where(finite, z, 0.0)
+    # flying pixels: mixed returns where the depth jumps
+    pad = np.pad(np.where(finite, zz, 50.0), 1, mode="edge")
+    nb = np.stack([pad[1:-1, :-2], pad[1:-1, 2:], pad[:-2, 1:-1], pad[2:, 1:-1]])
+    hi, lo = np.maximum(nb.max(0), zz), np.minimum(nb.min(0), zz)
+    fly = finite & (hi - lo > 0.1) & (rng.random(zz.shape) < flying_probability)
+    mix = rng.random(zz.shape)
+    zz = np.where(fly, lo + mix * (np.minimum(hi, 10.0) - lo), zz)
+    dist = zz * np.sqrt(ray2)
+    amplitude = np.where(finite, albedo / np.maximum(dist, 1e-3) ** 2, 0.0)
+    sigma = noise_at_1m / np.maximum(amplitude, 1e-4)
+    dist = dist + rng.normal(size=dist.shape) * np.minimum(sigma, 1.0)
+    if wrap_m is not None:
+        dist = np.mod(dist, wrap_m)
+    depth = np.where(finite, dist / np.sqrt(ray2), 0.0)
+    amp_noise = 1.0 + 0.02 * rng.normal(size=amplitude.shape)
+    return DepthFrame(
+        depth=depth.astype(np.float32),
+        intrinsics=intrinsics,
+        timestamp=timestamp,
+        amplitude=(amplitude * amp_noise).clip(0).astype(np.float32),
+    )
+
+
+def sphere_at_angles(pan_offset_rad: float, tilt_offset_rad: float, range_m: float) -> NDArray[np.float64]:
+    """Camera-frame centre whose angular offsets are (atan(X/Z), atan(Y/Z)) = the given angles."""
+    x, y = math.tan(pan_offset_rad), math.tan(tilt_offset_rad)
+    z = range_m / math.sqrt(1 + x * x + y * y)
+    return np.array([x * z, y * z, z])
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    """Median and 95th percentile time of detection + law over noisy 176 x 144 frames."""
+    law = PanTiltPbvsLaw()
+    n = 40 if quick else 300
+    rng = np.random.default_rng(1)
+    frames = []
+    for i in range(min(n, 60)):
+        ang = rng.uniform(-0.3, 0.3, size=2)
+        centre = sphere_at_angles(ang[0], ang[1] * 0.8, rng.uniform(0.7, 2.0))
+        frames.append(synthetic_tof_frame(spheres=[(centre, 0.05)], seed=i, background_depth=2.5))
+    times, found = [], 0
+    for _ in range(3):  # warm-up (imports, OpenCV allocations)
+        law.step(frames[0])
+    for i in range(n):
+        frame = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        out = law.step(frame)
+        times.append((time.perf_counter() - t0) * 1e3)
+        found += out.status.value in ("ok", "converged")
+    times.sort()
+    return {
+        "frames": n,
+        "resolution": f"{TOF_INTRINSICS.width}x{TOF_INTRINSICS.height}",
+        "median_step_ms": statistics.median(times),
+        "p95_step_ms": times[int(0.95 * (n - 1))],
+        "detection_rate": found / n,
+        "goal_ms": 5.0,
+    }
