@@ -66,7 +66,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.linalg import lapack
 
 from controllers.base import LawOutput, StepStatus
-from controllers.robust import MAD_TO_SIGMA, TUKEY_C, masked_median, tukey_from_location_scale, tukey_weights
+from controllers.robust import MAD_TO_SIGMA, TUKEY_C, masked_median, tukey_weights
 from hal.types import CameraIntrinsics, DepthFrame, Frame, Twist
 
 __all__ = [
@@ -190,8 +190,9 @@ class _Workspace:
 
     Reusing buffers keeps them hot in the cache and avoids the page faults of fresh large
     allocations, which cost as much as the arithmetic at these image sizes. Scratch images
-    "t0" ... "t4" are shared by successive stages (smoothing, gradient, slope test, statistics,
-    rows) to keep the working set small; each stage documents which ones it overwrites.
+    "t0" ... "t6" are shared by successive stages (smoothing, gradient, slope test, statistics,
+    rows) to keep the working set small: a stage may overwrite any scratch image that a later
+    stage does not read.
     """
 
     def __init__(self, shape: tuple[int, int]) -> None:
@@ -426,7 +427,6 @@ class _Prepared:
 
     valid: NDArray[np.bool_]
     mask: F32Array  # valid as 0/1
-    count: int
     z: F32Array
     zx: F32Array | None = None
     zy: F32Array | None = None
@@ -526,7 +526,7 @@ class DenseDepthLaw:
         else:
             np.subtract(F32(1.0), mask_f, out=z)  # 1 at invalid pixels keeps 1/Z finite
             z += dm
-        prep = _Prepared(valid=valid, mask=mask_f, count=int(np.count_nonzero(valid)), z=z)
+        prep = _Prepared(valid=valid, mask=mask_f, z=z)
         if gradient:
             zx, zy, sup, sy = ws.f("zx"), ws.f("zy"), ws.b("support"), ws.b("sup_y")
             _pair_gradient_into(zx, sup, z, mask_f, intr.fx, 1, ws)
@@ -657,7 +657,7 @@ class DenseDepthLaw:
             zi = zxi = zyi = cur.z  # unused: the rows at Z* are cached
         weights = np.empty(shape, dtype=F32)  # fresh: becomes the weight image of info
         hmat, gvec, err_sq = self._normal_equations(
-            weights, err_img, err, med, sigma, zi, zxi, zyi, grid, ref.rows, ws
+            weights, dev, err, sigma, zi, zxi, zyi, grid, ref.rows, ws
         )
         error_norm = math.sqrt(max(err_sq, 0.0))
         error_rms = error_norm / math.sqrt(n)
@@ -685,9 +685,8 @@ class DenseDepthLaw:
     def _normal_equations(
         self,
         weights: F32Array,
-        err_img: F32Array,
+        dev: F32Array,
         err: F32Array,
-        med: float,
         sigma: float,
         z: F32Array,
         zx: F32Array,
@@ -698,13 +697,17 @@ class DenseDepthLaw:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """Tukey weights into ``weights``, then H = (D L)^T (D L), g = (D L)^T D e and |D e|^2.
 
+        ``dev`` = |e - med(e)| (NaN where unused, hence weight 0), so w = fmax(1 - (dev / (c
+        sigma))^2, 0)^2 (eq. 13).
+
         With A = [D L_Z, D e]^T (7 rows), the 7 x 7 Gram matrix A A^T holds H, g and |D e|^2; its
         upper triangle is 7 matrix-vector products A[:j+1] a_j (fewer calls and memory passes
         than 28 dot products; level-3 BLAS is slow for this 7 x N shape). Large images go in
         chunks so that a chunk's rows are still in cache for the products. Sums in float64.
         """
         p = self._params
-        wf, ef, errf = weights.ravel(), err_img.ravel(), err.ravel()
+        wf, devf, errf = weights.ravel(), dev.ravel(), err.ravel()
+        inv = F32(1.0 / (p.tukey_c * sigma))
         zf, zxf, zyf = z.ravel(), zx.ravel(), zy.ravel()
         npix = wf.size
         chunk = -(-npix // -(-npix // _CHUNK))  # equal chunks of at most _CHUNK pixels
@@ -715,7 +718,11 @@ class DenseDepthLaw:
             b = min(a + chunk, npix)
             k = b - a
             w = wf[a:b]
-            tukey_from_location_scale(ef[a:b], med, sigma, p.tukey_c, out=w)  # 0 where unused
+            np.multiply(devf[a:b], inv, out=w)  # |u| / c
+            np.multiply(w, w, out=w)
+            np.subtract(F32(1.0), w, out=w)
+            np.fmax(w, F32(0.0), out=w)  # |u| > c -> 0; NaN (unused) -> 0
+            np.multiply(w, w, out=w)
             rows = a_buf[:, :k]
             np.multiply(w, errf[a:b], out=rows[6])  # D e
             if ref_rows is not None:
@@ -724,8 +731,9 @@ class DenseDepthLaw:
                 _rows_into(rows[:6], zf[a:b], zxf[a:b], zyf[a:b], grid.x[a:b], grid.y[a:b], w, tmp_buf[:k])
             for j in range(7):
                 gram[: j + 1, j] += np.dot(rows[: j + 1], rows[j])
-        upper = np.triu(gram)
-        gram = upper + np.triu(gram, 1).T
+        lower = gram.T.copy()  # only the upper triangle was accumulated
+        np.fill_diagonal(lower, 0.0)
+        gram += lower
         return gram[:6, :6], gram[:6, 6].copy(), float(gram[6, 6])
 
     def _solve(

@@ -21,7 +21,7 @@ Default layout (the sim scene ``marks``): the board lies flat 0.4 m in front of 
 with the centroid of the marks at the board centre (0.4, 0, 0.022); the start camera is 0.96 to
 1.05 m from the marks, tilted by 22 deg. Mark centres (world, m)::
 
-    (0.4586, 0.0929), (0.4493, -0.0933), (0.2602, 0.0874), (0.2486, -0.0784)   (z = 0.022)
+    (0.5105, 0.0874), (0.5008, -0.0988), (0.3000, 0.0988), (0.2887, -0.0874)   (z = 0.022)
 
 (:attr:`IbvsScenario.world_P_marks`, in the order of the paper's start list.)
 
@@ -196,7 +196,8 @@ def paper_scenario(
     if not goal_distance_m > 0.0:
         raise ValueError(f"paper_scenario: goal_distance_m must be > 0, got {goal_distance_m}")
     r_wg = np.asarray(world_R_goal_camera, dtype=np.float64)
-    if r_wg.shape != (3, 3) or not np.allclose(r_wg @ r_wg.T, np.eye(3), atol=1e-9) or np.linalg.det(r_wg) < 0:
+    is_rotation = r_wg.shape == (3, 3) and np.allclose(r_wg @ r_wg.T, np.eye(3), atol=1e-9)
+    if not is_rotation or np.linalg.det(r_wg) < 0:
         raise ValueError("paper_scenario: world_R_goal_camera must be a rotation matrix")
     # scale the pixels if the caller's intrinsics are of another resolution than 640x480
     sx, sy = intrinsics.width / 640.0, intrinsics.height / 480.0

@@ -1,10 +1,24 @@
 """``depthservo run`` app of seed 002: PBVS tracking of a sphere with a ToF camera on a pan-tilt.
 
-The loop runs at the camera rate on the rig's clock (lockstep simulated time, or wall time for
-hardware and CAN rigs): read a frame, ``law.step`` (detection + equations 5-8, or equation 4),
-send the pan and tilt rates, ``clock.sleep_until`` the next period. Without a sphere the unit
-stands still (``NO_FEATURES``), or sweeps the pan after ``search_after_s`` when
-``search_rate_rad_s`` > 0. Inside the hold band (0.02 rad) it stands still (``CONVERGED``).
+One iteration, at the camera's frame rate: read the joints, read a frame, detect the sphere,
+read the joints again, ``law.step`` (equations 5-8, or equation 4 with ``form: jacobian``; the
+measurement moved into the camera at the second joint reading, see ``latency_compensation``),
+send the pan and tilt rates, ``clock.sleep_until`` the next period. The loop runs on the clock of
+the commanded unit: the rig's lockstep simulated clock for a simulated unit, wall time for a
+driver (the PowerCube CAN unit). Without a sphere the unit stands still (``NO_FEATURES``), or
+sweeps the pan after ``search_after_s`` when ``search_rate_rad_s`` > 0. Inside the hold band
+(0.02 rad) it stands still (``CONVERGED``).
+
+CAN in simulation (``simulated_modules``): two simulated PowerCube modules answer the driver on
+a python-can virtual bus in this process and move the pybullet pan-tilt that carries the camera,
+paced in real time (sim_backends/peers/powercube_peer.py), as the PA-10 bridge of seed 003 does.
+
+The figures: ``time_to_converge_s`` is the time of the first step inside the hold band
+(CONVERGED); ``converged`` also needs the last measured error within 1.5 x the band;
+``control_rate_hz`` is (steps - 1) / (time of the last - first step) on the loop's clock;
+``overshoot_rad`` the largest error on the other side of zero (of an axis that started outside
+the band); ``max_tracking_error_rad`` the largest max(|delta_phi|, |delta_theta|) after the first
+convergence (moving sphere); ``true_*`` are the same from the simulator's ground truth.
 
 Outputs (``--out DIR``): ``result.json`` (``converged``, ``time_to_converge_s``,
 ``control_rate_hz``, ``final_error_rad``, ``max_tracking_error_rad`` when the sphere moves, and
@@ -187,7 +201,7 @@ class PbvsTrackingApp:
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--moving", action="store_true", help="the sphere moves across the view")
-        parser.add_argument("--duration", type=float, default=None, help="run length (s, simulated)")
+        parser.add_argument("--duration", type=float, default=None, help="run length (s)")
         parser.add_argument("--form", choices=("pan_tilt", "jacobian"), default=None,
                             help="control law: equations 5-8 (pan_tilt) or equation 4 (jacobian)")
         parser.add_argument("--no-plots", action="store_true", help="write result.json only")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,13 +31,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class StopCriteria:
-    """When the loop ends: convergence thresholds held for ``settle_steps`` steps, or a budget."""
+    """When the loop ends: on convergence, or when a budget runs out.
+
+    Converged: the law said so, or the commanded twist averaged over the last ``settle_steps``
+    steps is below both thresholds (the average lets sensor noise, which keeps single commands
+    jittering around zero, cancel out) and every one of those steps was OK.
+    """
 
     max_iterations: int = 400
+    min_iterations: int = 0
     time_budget_s: float = 60.0
-    linear_velocity_m_s: float = 2e-4
-    angular_velocity_rad_s: float = 2e-3
-    settle_steps: int = 5
+    linear_velocity_m_s: float = 3e-4
+    angular_velocity_rad_s: float = 1e-3
+    settle_steps: int = 15
 
 
 @dataclass
@@ -111,7 +118,8 @@ class CameraArmServo:
         crit = self.criteria
         records: list[StepRecord] = []
         wall0, t0 = time.perf_counter(), self.clock.now()
-        settled, reason, converged = 0, "max_iterations", False
+        reason, converged = "max_iterations", False
+        window: deque[np.ndarray] = deque(maxlen=crit.settle_steps)
         t_next = t0
         try:
             for it in range(crit.max_iterations):
@@ -139,17 +147,16 @@ class CameraArmServo:
                 records.append(rec)
                 if self.on_step is not None:
                     self.on_step(rec, out, frame)
-                slow = (
-                    np.linalg.norm(v[:3]) < crit.linear_velocity_m_s
-                    and np.linalg.norm(v[3:]) < crit.angular_velocity_rad_s
-                )
-                if out.status in (StepStatus.OK, StepStatus.CONVERGED) and (
-                    slow or out.status == StepStatus.CONVERGED
-                ):
-                    settled += 1
+                if out.status == StepStatus.OK:
+                    window.append(v)
                 else:
-                    settled = 0
-                if settled >= crit.settle_steps:
+                    window.clear()
+                mean_v = np.mean(window, axis=0) if window else v
+                slow = len(window) == window.maxlen and (
+                    np.linalg.norm(mean_v[:3]) < crit.linear_velocity_m_s
+                    and np.linalg.norm(mean_v[3:]) < crit.angular_velocity_rad_s
+                )
+                if (slow or out.status == StepStatus.CONVERGED) and it + 1 >= crit.min_iterations:
                     converged, reason = True, "converged"
                     break
                 if self.clock.now() - t0 >= crit.time_budget_s:

@@ -107,8 +107,12 @@ def _report(result: LawOutput | StepReport | Mapping[str, Any] | None) -> StepRe
         info = {k: float(v) for k, v in result.info.items() if isinstance(v, (int, float, np.floating, bool))}
         return StepReport(result.status.value, float(result.error_norm), info)
     if isinstance(result, Mapping):
-        return StepReport(str(result.get("status", "ok")), float(result.get("error_norm", math.nan)),
-                          dict(result.get("info", {})), bool(result.get("done", False)))
+        return StepReport(
+            str(result.get("status", "ok")),
+            float(result.get("error_norm", math.nan)),
+            dict(result.get("info", {})),
+            bool(result.get("done", False)),
+        )
     raise TypeError(f"step_fn returned {type(result).__name__}; expected LawOutput, StepReport or a mapping")
 
 
@@ -163,7 +167,9 @@ class ControllerService:
         self.verifier = verifier
         self._wall = WallClock()
         self._status_pub = self.session.declare_publisher(
-            self.keys.status, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH
+            self.keys.status,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.DATA_HIGH,
         )
         self._queryables = [self.session.declare_queryable(self.keys.cmd(v)) for v in VERBS]
         self._queryables.append(self.session.declare_queryable(self.keys.info))
@@ -202,7 +208,11 @@ class ControllerService:
             "steps": self.steps,
             "status": last.status,
             "error_norm": wire.finite_or_none(last.error_norm),
-            "info": {k: wire.finite_or_none(v) for k, v in last.info.items()},
+            "info": {
+                str(k): wire.finite_or_none(float(v))
+                for k, v in last.info.items()
+                if isinstance(v, (int, float, np.floating, np.integer, bool))
+            },
             "last_error": self.last_error,
             "counters": dict(self.counters),
             "time": time.time(),
@@ -216,8 +226,9 @@ class ControllerService:
                 log.warning("controller %s: on_stop failed: %s", self.name, exc)
 
     # -- the loop ------------------------------------------------------------------------------
-    def spin(self, stop: threading.Event | None = None, duration: float | None = None,
-             max_steps: int | None = None) -> None:
+    def spin(
+        self, stop: threading.Event | None = None, duration: float | None = None, max_steps: int | None = None
+    ) -> None:
         """Serve queries and step while running, until ``shutdown()``/``stop`` or a budget ends."""
         t_end = None if duration is None else self._wall.now() + duration
         steps0 = self.steps
@@ -276,7 +287,9 @@ class ControllerService:
     def _publish_status(self) -> None:
         self._seq += 1
         try:
-            self._status_pub.put(bytes(wire.encode_json(self.status(), stamp=time.time(), sequence=self._seq)))
+            self._status_pub.put(
+                bytes(wire.encode_json(self.status(), stamp=time.time(), sequence=self._seq))
+            )
         except Exception as exc:  # a closing session
             log.debug("status publish failed: %s", exc)
 
@@ -305,7 +318,9 @@ class ControllerService:
                     self.retarget(self.decode_reference(_retarget_request(msg)))
                 reply = {"ok": True, **self.status()}
             query.reply(key, bytes(wire.encode_json(reply)))
-        except (DepthServoError, ValueError, TypeError) as exc:
+        except Exception as exc:  # a bad request or a failing decode_reference: the service goes on
+            if not isinstance(exc, (DepthServoError, ValueError, TypeError)):
+                log.exception("controller %s: %s query failed", self.name, key)
             query.reply_err(bytes(wire.encode_json({"error": str(exc), "type": type(exc).__name__})))
 
     def _reject(self, counter: str, reason: str) -> None:
@@ -376,8 +391,9 @@ def _retarget_request(msg: wire.Message | None) -> RetargetRequest:
     if msg.kind == Kind.JSON:
         return RetargetRequest(json=wire.decode_json(msg))
     if msg.kind == Kind.DEPTH_FRAME:
-        copy = wire.Message(msg.kind, {r: a.copy() for r, a in msg.arrays.items()}, msg.stamp, msg.frame_id,
-                            msg.sequence)
+        copy = wire.Message(
+            msg.kind, {r: a.copy() for r, a in msg.arrays.items()}, msg.stamp, msg.frame_id, msg.sequence
+        )
         return RetargetRequest(frame=wire.decode_depth_frame(copy))
     raise ProtocolError("controller", f"retarget takes JSON or a depth frame, not {msg.kind.name}")
 
@@ -385,28 +401,33 @@ def _retarget_request(msg: wire.Message | None) -> RetargetRequest:
 class ControllerClient:
     """Drive a :class:`ControllerService` from another program."""
 
-    def __init__(self, session: zenoh.Session, namespace: str, name: str, *, signer: Signer | None = None,
-                 timeout_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        namespace: str,
+        name: str,
+        *,
+        signer: Signer | None = None,
+        timeout_s: float = 2.0,
+    ) -> None:
         self.session = session
         self.keys = ControllerKeys(namespace, name)
         self.signer = signer
         self.timeout_s = timeout_s
-        self._seq = 0
 
     @classmethod
     def for_transport(cls, session: zenoh.Session, transport: TransportConfig, name: str) -> ControllerClient:
         return cls(session, transport.namespace, name, signer=signer_for(transport))
 
     def _payload(self, message: bytearray, key: str) -> bytes:
-        self._seq += 1
-        message[8:16] = self._seq.to_bytes(8, "little")  # header sequence field
         return bytes(self.signer.sign(message, key) if self.signer is not None else message)
 
     def _call(self, verb: str, message: bytearray | None = None) -> dict[str, Any]:
         key = self.keys.cmd(verb) if verb in VERBS else self.keys.info
         if message is None and verb in VERBS:
-            message = wire.encode(Kind.LIFECYCLE, {Role.TEXT: np.frombuffer(verb.encode(), np.uint8)},
-                                  stamp=time.time())
+            message = wire.encode(
+                Kind.LIFECYCLE, {Role.TEXT: np.frombuffer(verb.encode(), np.uint8)}, stamp=time.time()
+            )
         payload = self._payload(message, key) if message is not None else None
         for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
             if reply.ok is not None:

@@ -112,8 +112,11 @@ class SphereDetectorParams(BaseModel):
     )
     min_inside: float = Field(0.9, gt=0.0, le=1.0, description="fraction of the region inside the disc")
     min_silhouette_points: int = Field(6, ge=5, description="fewest silhouette points to fit")
+    refine_outline: bool = Field(
+        True, description="re-segment by distance near the first fit and refit (recovers a noisy rim)"
+    )
     min_radius_px: float = Field(
-        3.0, gt=0.0,
+        4.0, gt=0.0,
         description="smallest image radius (px) of a sphere: farther than f R / r it is not told from noise",
     )
     min_arc_coverage: float = Field(
@@ -180,7 +183,10 @@ def fit_silhouette_cone(pts: FloatArray, k: CameraIntrinsics) -> tuple[FloatArra
     arc (a partly hidden sphere), where an ellipse fit is not.
     """
     rays = _rays(pts, k)
-    w, *_ = np.linalg.lstsq(rays, np.ones(len(rays)), rcond=None)
+    try:  # normal equations: 3 unknowns, well conditioned for any arc of a few pixels
+        w = np.linalg.solve(rays.T @ rays, rays.sum(axis=0))
+    except np.linalg.LinAlgError:
+        return None
     nw = float(np.linalg.norm(w))
     if not np.isfinite(nw) or nw <= 1.0 or w[2] <= 0:
         return None
@@ -429,51 +435,42 @@ class SphereDetector:
             cand.reason = "too_small"
             return cand
 
-        sil = self._silhouette(ctx, mask, xa, ya)
-        if sil is None or sil.shape[0] < p.min_silhouette_points:
-            cand.reason = "too_few_silhouette_points"
+        fit = self._fit(ctx, mask, xa, ya, cand)
+        depth = self._distance(ctx, mask, xa, ya, fit.centre) if fit is not None else None
+        if fit is not None and depth is None:
+            cand.reason = "too_few_depth_pixels"
             return cand
-        cone = fit_silhouette_cone(sil, k)
-        if cone is None:
-            cand.reason = "fit_failed"
+        if p.refine_outline:
+            if fit is not None and depth is not None:
+                guess, d_guess, reach = fit.centre, depth.d_centre, 1.15
+                r_first = f * math.tan(fit.beta)
+                r_expected = f * R / math.sqrt(max(d_guess * d_guess - R * R, 1e-12))
+                needed = r_first < (1.0 - p.radius_tolerance) * r_expected - 1.0  # it would fail
+            else:  # no usable outline: start from the region's centroid (a half disc's is 0.42 r off)
+                cu0, cv0 = float(uu.mean() + xa), float(vv.mean() + ya)
+                guess = _rays(np.array([[cu0, cv0]]), k)[0]
+                d_guess, reach, needed = (z_med + 0.7 * R) / guess[2], 1.6, True
+            # re-segmentation near the first guess when its circle is too small for the depth (it
+            # would fail the size check) or there is none: the sphere's grazing rim is noisy and
+            # often cut off the region by the edge filter. Refit on the new outline when it holds.
+            refined = self._refine(ctx, mask, xa, ya, guess, d_guess, reach) if needed else None
+            if refined is not None:
+                mask_r, xa_r, ya_r = refined
+                trial = Candidate(label=label, area=int(mask_r.sum()), depth_m=z_med)
+                fit_r = self._fit(ctx, mask_r, xa_r, ya_r, trial)
+                depth_r = self._distance(ctx, mask_r, xa_r, ya_r, fit_r.centre) if fit_r else None
+                if fit_r is not None and depth_r is not None:
+                    mask, xa, ya, fit, depth = mask_r, xa_r, ya_r, fit_r, depth_r
+                    area = trial.area
+                    cand.extra.update(trial.extra, refined=1.0)
+                    cand.reason = "accepted"
+        if fit is None or depth is None:
             return cand
-        centre, beta = cone
-        cu_px, cv_px = k.fx * centre[0] / centre[2] + k.cx, k.fy * centre[1] / centre[2] + k.cy
-        coverage = _arc_coverage(sil, cu_px, cv_px, f * math.tan(beta))
-        cand.extra["coverage"] = coverage
-        if coverage < p.min_arc_coverage:
-            cand.reason = "arc_too_short"
-            return cand
-        # circularity: the outline points must lie on the fitted circle (also on a partial arc)
-        rays_sil = _rays(sil, k)
-        residual_px = f * float(np.sqrt(np.mean((np.arccos(np.clip(rays_sil @ centre, -1, 1)) - beta) ** 2)))
-        cand.extra["residual_px"] = residual_px
-        if residual_px > max(p.max_outline_residual * f * math.tan(beta), 1.25):
-            cand.reason = "not_circular"
-            return cand
-        method, axis_ratio = "circle", 1.0
-        if coverage >= p.min_ellipse_coverage:
-            # the paper's method: Fitzgibbon's direct ellipse fit, then the ellipse centre moved
-            # to the image of the sphere centre (sphere_direction). A small noisy outline can give
-            # an elongated ellipse: then the circle (cone) fit stands.
-            (ex, ey), (ea, eb), _angle = cv2.fitEllipseDirect(sil.astype(np.float32))
-            if ea > 0 and eb > 0 and np.isfinite([ex, ey, ea, eb]).all():
-                ratio = float(min(ea, eb) / max(ea, eb))
-                cand.extra["axis_ratio"] = ratio
-                if ratio >= p.min_axis_ratio:
-                    method, axis_ratio = "ellipse", ratio
-                    x_e, y_e = sphere_direction(float(ex), float(ey), float(ea + eb) / 4.0, k)
-                    centre = np.array([x_e, y_e, 1.0]) / math.sqrt(1.0 + x_e * x_e + y_e * y_e)
-                    beta = float(np.mean(np.arccos(np.clip(rays_sil @ centre, -1.0, 1.0))))
-        # the contour runs through the centres of the outermost pixels: the edge is 0.5 px out
-        beta += 0.5 / f
+        centre, beta = fit.centre, fit.beta
         r_px = f * math.tan(beta)
 
         # the region lies inside the sphere's cone and fills it
-        pix = np.column_stack([uu + xa, vv + ya]).astype(np.float64)
-        rays = _rays(pix, k)
-        cos_g = np.clip(rays @ centre, -1.0, 1.0)
-        inside = float(np.mean(cos_g >= math.cos(beta + 1.5 / f)))
+        inside = float(np.mean(depth.cos_all >= math.cos(beta + 1.5 / f)))
         fill = area / (math.pi * r_px * r_px)
         cand.extra.update(inside=inside, fill=fill)
         if inside < p.min_inside:
@@ -483,23 +480,8 @@ class SphereDetector:
             cand.reason = "disc_not_filled"
             return cand
 
-        # distance of the centre: along ray i the surface is at range t_i, the ray makes the
-        # angle g_i with the centre direction, so D_i = t_i cos g_i + sqrt(R^2 - t_i^2 sin^2 g_i)
-        # (exact for a sphere); D = median over the pixels whose ray passes within 0.85 R
-        zr = ctx.raw[ya:ya + h_roi, xa:xa + w_roi][vv, uu].astype(np.float64)
-        ok = zr > 0
-        t = zr[ok] / rays[ok, 2]
-        cg = cos_g[ok]
-        lateral = t * np.sqrt(np.maximum(1.0 - cg * cg, 0.0))
-        inner = lateral < 0.85 * R
-        if int(inner.sum()) < 3:
-            cand.reason = "too_few_depth_pixels"
-            return cand
-        hgt = np.sqrt(np.maximum(R * R - lateral * lateral, 0.0))
-        along = t * cg
-        d_centre = float(_median(along[inner] + hgt[inner]))
-        points = t[inner, None] * rays[ok][inner]
-        res_sphere, res_plane, plane_wins = _sphere_and_plane_residuals(points, d_centre * centre, R)
+        d_centre = depth.d_centre
+        res_sphere, res_plane, plane_wins = _sphere_and_plane_residuals(depth.points, d_centre * centre, R)
         cand.extra.update(sphere_residual_m=res_sphere, plane_residual_m=res_plane, plane_wins=plane_wins)
         # noise alone can make either fit win on half of the points: a flat thing also loses on
         # most of them (a sphere of 5 cm at 3 m under ToF noise: 50-60 %, a flat disc: 75 %)
@@ -527,12 +509,163 @@ class SphereDetector:
         position = d_centre * centre  # equation (2): P = Z K^-1 p with Z = D c_z
         x_n, y_n = centre[0] / centre[2], centre[1] / centre[2]
         cand.detection = SphereDetection(
-            u=k.fx * x_n + k.cx, v=k.fy * y_n + k.cy, radius_px=r_px, position=position, method=method,
-            pixels=area, coverage=coverage, axis_ratio=axis_ratio, sphere_residual_m=res_sphere,
+            u=k.fx * x_n + k.cx, v=k.fy * y_n + k.cy, radius_px=r_px, position=position, method=fit.method,
+            pixels=area, coverage=fit.coverage, axis_ratio=fit.axis_ratio, sphere_residual_m=res_sphere,
             timestamp=ctx.frame.timestamp,
         )
-        cand.score = abs(r_px - r_exp) / r_exp + (1.0 - inside) + 0.1 * (1.0 - coverage)
+        cand.score = abs(r_px - r_exp) / r_exp + (1.0 - inside) + 0.1 * (1.0 - fit.coverage)
         return cand
+
+    def _fit(self, ctx: _Frame, mask: NDArray[np.bool_], xa: int, ya: int, cand: Candidate) -> _Fit | None:
+        """Outline, circle (cone) fit, coverage and circularity, then the paper's ellipse fit."""
+        p = self.params
+        f = ctx.f
+        k = ctx.frame.intrinsics
+        sil = self._silhouette(ctx, mask, xa, ya)
+        if sil is None or sil.shape[0] < p.min_silhouette_points:
+            cand.reason = "too_few_silhouette_points"
+            return None
+        cone = fit_silhouette_cone(sil, k)
+        if cone is None:
+            cand.reason = "fit_failed"
+            return None
+        centre, beta = cone
+        cu_px, cv_px = k.fx * centre[0] / centre[2] + k.cx, k.fy * centre[1] / centre[2] + k.cy
+        coverage = _arc_coverage(sil, cu_px, cv_px, f * math.tan(beta))
+        cand.extra["coverage"] = coverage
+        if coverage < p.min_arc_coverage:
+            cand.reason = "arc_too_short"
+            return None
+        # circularity: the outline points must lie on the fitted circle (also on a partial arc)
+        rays_sil = _rays(sil, k)
+        residual_px = f * float(np.sqrt(np.mean((np.arccos(np.clip(rays_sil @ centre, -1, 1)) - beta) ** 2)))
+        cand.extra["residual_px"] = residual_px
+        if residual_px > max(p.max_outline_residual * f * math.tan(beta), 1.25):
+            cand.reason = "not_circular"
+            return None
+        method, axis_ratio = "circle", 1.0
+        if coverage >= p.min_ellipse_coverage:
+            # the paper's method: Fitzgibbon's direct ellipse fit, then the ellipse centre moved
+            # to the image of the sphere centre (sphere_direction). A small noisy outline can give
+            # an elongated ellipse: then the circle (cone) fit stands.
+            (ex, ey), (ea, eb), _angle = cv2.fitEllipseDirect(sil.astype(np.float32))
+            if ea > 0 and eb > 0 and np.isfinite([ex, ey, ea, eb]).all():
+                ratio = float(min(ea, eb) / max(ea, eb))
+                cand.extra["axis_ratio"] = ratio
+                if ratio >= p.min_axis_ratio:
+                    method, axis_ratio = "ellipse", ratio
+                    x_e, y_e = sphere_direction(float(ex), float(ey), float(ea + eb) / 4.0, k)
+                    centre = np.array([x_e, y_e, 1.0]) / math.sqrt(1.0 + x_e * x_e + y_e * y_e)
+                    beta = float(np.mean(np.arccos(np.clip(rays_sil @ centre, -1.0, 1.0))))
+        # the contour runs through the centres of the outermost pixels: the edge is 0.5 px out
+        return _Fit(centre, beta + 0.5 / f, coverage, method, axis_ratio)
+
+    def _distance(
+        self, ctx: _Frame, mask: NDArray[np.bool_], xa: int, ya: int, centre: FloatArray
+    ) -> _Depth | None:
+        """Distance D of the sphere centre from the region's measured depths (see the module doc).
+
+        Along ray i the surface is at range t_i, the ray makes the angle g_i with the centre
+        direction, so D_i = t_i cos g_i + sqrt(R^2 - t_i^2 sin^2 g_i) (exact for a sphere); D is
+        the median over the pixels whose ray passes within 0.85 R of the centre.
+        """
+        R = self.params.sphere_radius_m
+        k = ctx.frame.intrinsics
+        h_roi, w_roi = mask.shape
+        vv, uu = np.nonzero(mask)
+        rays = _rays(np.column_stack([uu + xa, vv + ya]).astype(np.float64), k)
+        cos_all = np.clip(rays @ centre, -1.0, 1.0)
+        zr = ctx.raw[ya:ya + h_roi, xa:xa + w_roi][vv, uu].astype(np.float64)
+        ok = zr > 0
+        t = zr[ok] / rays[ok, 2]
+        cg = cos_all[ok]
+        lateral = t * np.sqrt(np.maximum(1.0 - cg * cg, 0.0))
+        inner = lateral < 0.85 * R
+        if int(inner.sum()) < 3:
+            return None
+        hgt = np.sqrt(np.maximum(R * R - lateral[inner] ** 2, 0.0))
+        d_centre = float(_median(t[inner] * cg[inner] + hgt))
+        return _Depth(d_centre, cos_all, t[inner, None] * rays[ok][inner])
+
+    def _refine(
+        self, ctx: _Frame, mask: NDArray[np.bool_], xa: int, ya: int, c: FloatArray, d_centre: float,
+        reach: float,
+    ) -> tuple[NDArray[np.bool_], int, int] | None:
+        """The sphere's pixels near a first guess (centre direction c, distance), and their offset.
+
+        Pixels within ``reach`` expected radii of the guessed centre whose amplitude is at least
+        a third of the region's (or, without an amplitude image, whose depth lies in the sphere's
+        depth band), cut from thin attachments by an opening, connected to the region.
+        """
+        p = self.params
+        R = p.sphere_radius_m
+        k = ctx.frame.intrinsics
+        f = ctx.f
+        if d_centre <= R:
+            return None
+        r_exp = f * R / math.sqrt(d_centre * d_centre - R * R)
+        cu, cv_ = k.fx * c[0] / c[2] + k.cx, k.fy * c[1] / c[2] + k.cy
+        r_win = (reach + 0.15) * r_exp + 4.0
+        x0, y0 = max(int(cu - r_win), 0), max(int(cv_ - r_win), 0)
+        x1, y1 = min(int(cu + r_win) + 2, k.width), min(int(cv_ + r_win) + 2, k.height)
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            return None
+        z_c = d_centre * c[2]
+        margin = max(p.edge_jump_m, p.edge_jump_relative * z_c)
+        sub = ctx.raw[y0:y1, x0:x1]
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        near_circle = (xx - cu) ** 2 + (yy - cv_) ** 2 <= (reach * r_exp + 1.5) ** 2
+        amp = ctx.frame.amplitude
+        if amp is not None:
+            # amplitude ~ reflectivity cos(incidence) / d^2 falls to the sphere's rim smoothly, where
+            # its distances are the noisiest: the sphere is where the amplitude is at least a third
+            # of the region's (its centre's), out to 0.94 R; a loose depth band keeps the nearer
+            # occluders, the flying pixels next to them and the background out
+            a_sub = amp[y0:y1, x0:x1]
+            a_ref = _quantile(amp[ya:ya + mask.shape[0], xa:xa + mask.shape[1]][mask], 0.9)
+            band = (a_sub >= a_ref / 3.0) & (sub >= z_c - R - margin) & (sub <= z_c + R + 3.0 * margin)
+        else:
+            # the grazing rim is the noisiest part: twice the margin behind the tangent depth
+            band = (sub >= z_c - R - margin) & (sub <= z_c + 2.0 * margin)
+        band &= near_circle
+        band = cv2.morphologyEx(band.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        kr = max(1, round(0.2 * r_exp))
+        band = cv2.morphologyEx(
+            band, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * kr + 1, 2 * kr + 1))
+        )
+        # keep the part that overlaps the original region
+        own = np.zeros(band.shape, dtype=bool)
+        h_roi, w_roi = mask.shape
+        oy0, ox0 = ya - y0, xa - x0
+        sy0, sx0 = max(oy0, 0), max(ox0, 0)
+        sy1, sx1 = min(oy0 + h_roi, band.shape[0]), min(ox0 + w_roi, band.shape[1])
+        if sy1 <= sy0 or sx1 <= sx0:
+            return None
+        own[sy0:sy1, sx0:sx1] = mask[sy0 - oy0:sy1 - oy0, sx0 - ox0:sx1 - ox0]
+        _, lab = cv2.connectedComponents(band, connectivity=8)
+        ids = np.unique(lab[own & (lab > 0)])
+        if ids.size == 0:
+            return None
+        refined = np.isin(lab, ids)
+        if int(refined.sum()) <= int(mask.sum()):
+            return None
+        return refined, x0, y0
+
+
+@dataclass(frozen=True)
+class _Fit:
+    centre: FloatArray  # unit direction of the sphere centre (camera frame)
+    beta: float  # angular radius (rad)
+    coverage: float
+    method: str
+    axis_ratio: float
+
+
+@dataclass(frozen=True)
+class _Depth:
+    d_centre: float  # distance of the centre (m)
+    cos_all: FloatArray  # cos of the angle between each region pixel's ray and the centre
+    points: FloatArray  # 3D points of the inner pixels (n, 3)
 
 
 #: margin (px) around a region's bounding box: the outline test looks 3 px out

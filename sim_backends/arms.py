@@ -145,7 +145,11 @@ class SimArm(Arm, GroundTruth):
         else:
             q0 = _default_q(model)
         limits = CartesianLimits(params.max_linear_speed, params.max_angular_speed)
-        return cls(name, world, model, w_T_b, q0, params.time_constant_s, ctx.clock, limits, params.visual)
+        arm = cls(name, world, model, w_T_b, q0, params.time_constant_s, ctx.clock, limits, params.visual)
+        e_T_c = camera_mount_on(ctx, name)
+        if e_T_c is not None:  # also for a camera on the WAM's wrist pan-tilt (flange = its frame)
+            arm.set_camera_mount(e_T_c)
+        return arm
 
     # -- hal backend hooks ---------------------------------------------------------------------
     def _connect(self) -> None:

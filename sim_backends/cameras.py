@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+from abc import abstractmethod
 from typing import Any, ClassVar
 
 import numpy as np
@@ -153,10 +154,11 @@ class SimCamera(DepthCamera, GroundTruth):
     def _needs_segmentation(self) -> bool:
         return False
 
+    @abstractmethod
     def _measure(
         self, render: RenderResult
     ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None, NDArray[np.uint8] | None]:
-        raise NotImplementedError
+        """(depth, amplitude or None, colour or None) measured from an exact rendering."""
 
 
 def _resolve_pose(ctx: Any, name: str, world: SimWorld) -> tuple[SimMount | None, FloatArray]:

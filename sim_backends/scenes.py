@@ -599,11 +599,12 @@ TABLETOP_VIPER_Q_HINT: tuple[float, ...] = (0.0, -1.2, 3.6, 0.0, 1.2, -math.pi /
 def build_tabletop(client: int, rng: np.random.Generator, options: TabletopOptions) -> Scene:
     """Seed 000 (Teulière & Marchand 2012): objects of various shapes and materials on a low table.
 
-    The table top (0.6 x 0.9 m at 0.40 m) is smaller than the Kinect footprint at 1 m (1.09 x
-    0.79 m), so the floor, 1.4 m from the camera, shows around the table: large depth
-    discontinuities. An ADEPT Viper stands beside the table on a pedestal (base at x = 0, 1.0 m
-    high); view ``desired`` looks straight down from 1.0 m above the table centre, and the arm
-    reaches poses 15 cm / 22 deg around it within its joint limits (tests/sim/test_scenes.py).
+    The table top (0.6 x 0.9 m at 0.40 m) is smaller than the Kinect footprint at 1 m (1.22 m
+    along the table's 0.9 m side, 0.91 m along its 0.6 m side, fx = 525 px), so the floor, 1.4 m
+    from the camera, shows around the table: large depth discontinuities. An ADEPT Viper stands
+    beside the table on a pedestal (base at x = 0, 1.0 m high); view ``desired`` looks straight
+    down from 1.0 m above the table centre, and the arm reaches poses 15 cm / 22 deg around it
+    within its joint limits (tests/sim/test_scenes.py).
     """
     scene = Scene("tabletop", client, rng, options)
     h = options.table_height

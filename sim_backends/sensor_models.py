@@ -315,7 +315,15 @@ class KinectNoise:
             sig_z += np.float32(m.axial_angle_coeff) * rl * rl / np.sqrt(zs)
         out = zs + sig_z * fast.normal((h, w))
         if m.quantise:
-            out = m.quantise_depth(out).astype(np.float32)
+            # raw disparity level and back (the measured depths lie in ~0.75..4.5 m: raw in 0..1023)
+            a, b = np.float32(m.disparity_a), np.float32(m.disparity_b)
+            np.reciprocal(out, out=out)
+            out -= b
+            out /= a
+            np.rint(out, out=out)
+            out *= a
+            out += b
+            np.reciprocal(out, out=out)
         out[~valid] = 0.0
         return out
 

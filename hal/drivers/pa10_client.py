@@ -200,7 +200,9 @@ class PA10UdpArm(Arm):
                 with self._cond:
                     busy = next((e for _, e in self._errors if e.code == pp.ErrorCode.BUSY), None)
                 if busy is not None:
-                    raise DeviceFault(self.name, f"bridge refused the session: BUSY: {busy.message}") from None
+                    raise DeviceFault(
+                        self.name, f"bridge refused the session: BUSY: {busy.message}"
+                    ) from None
                 raise
             v = self.server_version
             assert v is not None

@@ -137,6 +137,7 @@ class WamPuckArm(Arm):
         self._w_est = np.zeros(4)
         self._t_state = -np.inf
         self._poll_sent_at = 0.0
+        self._t_last_cmd = 0.0
         self._qd_cmd = np.zeros(4)
         self._integral = np.zeros(4)
         self._polling = False
@@ -533,7 +534,9 @@ class WamPuckArm(Arm):
                     got.add(frame.arbitration_id >> 5 & 0x1F)
             now = self.clock.now()
             self._update_state(now)
-            command = self._command_frame(self._loop.period_s)
+            dt = min(max(now - self._t_last_cmd, 0.0), 5.0 * self._loop.period_s)  # the real period
+            self._t_last_cmd = now
+            command = self._command_frame(dt)
             out: list[CanFrame] = [command] if command is not None else []
             if healthy and now - self._last_heartbeat >= p.heartbeat_period_s:
                 self._heartbeat_no += 1

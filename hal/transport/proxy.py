@@ -64,17 +64,25 @@ class RemoteParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    device: str | None = Field(None, description="name of the device on the server (default: this device's name)")
+    device: str | None = Field(
+        None, description="name of the device on the server (default: this device's name)"
+    )
     namespace: str | None = Field(None, description="rig namespace (default: transport.namespace of the rig)")
     connect: list[str] | None = Field(
         None, description="endpoints of the server, e.g. tcp/127.0.0.1:7447 (default: transport.connect)"
     )
-    listen: list[str] | None = Field(None, description="this node's listen endpoints (default: transport.listen)")
+    listen: list[str] | None = Field(
+        None, description="this node's listen endpoints (default: transport.listen)"
+    )
     connect_timeout_s: float = Field(10.0, gt=0.0, description="wait this long for the device to appear")
     query_timeout_s: float = Field(2.0, gt=0.0, description="timeout of info / lifecycle queries")
     frame_timeout_s: float = Field(1.0, gt=0.0, description="read() without a timeout waits this long")
     stale_timeout_s: float = Field(0.5, gt=0.0, description="state older than this is a DeviceTimeout")
     deactivate_on_close: bool = Field(False, description="close() also deactivates the served device")
+    writable_frames: bool = Field(
+        False,
+        description="copy received frames into writable arrays (default: read-only views, one copy less)",
+    )
 
 
 def session_resource(ctx: Any, transport: TransportConfig, params: RemoteParams) -> zenoh.Session:
@@ -96,8 +104,15 @@ def chain_from_dict(d: dict[str, Any]) -> DHChain:
     """Rebuild the served arm's DH chain from its description (``server.chain_to_dict``)."""
     try:
         joints = [
-            DHJoint(j["a"], j["d"], j["alpha"], j["theta_offset"], q_min=j["q_min"], q_max=j["q_max"],
-                    qd_max=j["qd_max"])
+            DHJoint(
+                j["a"],
+                j["d"],
+                j["alpha"],
+                j["theta_offset"],
+                q_min=j["q_min"],
+                q_max=j["q_max"],
+                qd_max=j["qd_max"],
+            )
             for j in d["joints"]
         ]
         return DHChain(d["name"], joints, np.array(d["base_T_0"]), np.array(d["n_T_flange"]))
@@ -131,14 +146,17 @@ class RemoteLink:
         self.lost = False
         self.lost_at: float | None = None
         self.generation = 0
-        self._seq = 0
+        self._seqs: dict[str, int] = {}
+        self._send_lock = threading.Lock()
         self._closed = False
         self._subs: list[Any] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.on_back: Callable[[], None] | None = None
         self.on_lost: Callable[[], None] | None = None
         self._resync = threading.Event()
-        self._liveliness = session.liveliness().declare_subscriber(keys.alive, self._on_liveliness, history=True)
+        self._liveliness = session.liveliness().declare_subscriber(
+            keys.alive, self._on_liveliness, history=True
+        )
         self._thread = threading.Thread(target=self._supervise, name=f"zenoh-link-{name}", daemon=True)
         self._thread.start()
 
@@ -166,8 +184,9 @@ class RemoteLink:
         with self.cond:
             if not self.cond.wait_for(lambda: self.alive, timeout):
                 raise DeviceTimeout(
-                    self.name, f"no device at {self.keys.base} within {timeout:.1f} s; is `depthservo serve` "
-                    f"running and reachable (connect endpoints {self.endpoints})?"
+                    self.name,
+                    f"no device at {self.keys.base} within {timeout:.1f} s; is `depthservo serve` "
+                    f"running and reachable (connect endpoints {self.endpoints})?",
                 )
 
     def _supervise(self) -> None:
@@ -203,16 +222,20 @@ class RemoteLink:
     def check(self) -> None:
         """Raise :class:`DeviceLost` while the device is gone (or coming back)."""
         if self.lost:
-            raise DeviceLost(self.name, f"remote device {self.keys.base} is gone (its server stopped or the "
-                                        f"link closed); waiting for it to come back")
+            raise DeviceLost(
+                self.name,
+                f"remote device {self.keys.base} is gone (its server stopped or the "
+                f"link closed); waiting for it to come back",
+            )
 
     # -- queries -------------------------------------------------------------------------------
     def query(self, what: str, payload: bytes | bytearray | None = None, key: str | None = None) -> Any:
         key = key or self.keys.query(what)
         timeout = self.params.query_timeout_s
         try:
-            replies = self.session.get(key, payload=bytes(payload) if payload is not None else None,
-                                       timeout=timeout)
+            replies = self.session.get(
+                key, payload=bytes(payload) if payload is not None else None, timeout=timeout
+            )
             for reply in replies:
                 if reply.ok is not None:
                     msg = wire.decode(reply.ok.payload.to_bytes(), source=self.name)
@@ -229,8 +252,15 @@ class RemoteLink:
         raise DeviceTimeout(self.name, f"no reply to {key} within {timeout:.1f} s")
 
     def lifecycle(self, transition: str) -> dict[str, Any]:
-        msg = self._signed(wire.encode(Kind.LIFECYCLE, {wire.Role.TEXT: np.frombuffer(transition.encode(), np.uint8)},
-                                       stamp=time.time(), sequence=self._next_seq()), self.keys.lifecycle)
+        msg = self._signed(
+            wire.encode(
+                Kind.LIFECYCLE,
+                {wire.Role.TEXT: np.frombuffer(transition.encode(), np.uint8)},
+                stamp=time.time(),
+                sequence=self._next_seq(self.keys.lifecycle),
+            ),
+            self.keys.lifecycle,
+        )
         reply = self.query("lifecycle", msg, key=self.keys.lifecycle)
         return reply if isinstance(reply, dict) else {}
 
@@ -238,9 +268,12 @@ class RemoteLink:
     def subscribe(self, topic: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._subs.append(self.session.declare_subscriber(self.keys.state(topic), callback))
 
-    def _next_seq(self) -> int:
-        self._seq += 1
-        return self._seq
+    def _next_seq(self, key: str) -> int:
+        """Header sequence numbers count the commands sent on each key (replays are caught by the
+        signature trailer, see hal.transport.security)."""
+        with self._send_lock:
+            self._seqs[key] = seq = self._seqs.get(key, 0) + 1
+            return seq
 
     def _signed(self, message: bytearray, key: str) -> bytearray:
         return self.signer.sign(message, key) if self.signer is not None else message
@@ -251,11 +284,13 @@ class RemoteLink:
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME,
                 express=True,
             )
             self._pubs[topic] = pub
-        msg = wire.command(kind, stamp=time.time(), sequence=self._next_seq(), **fields)
+        msg = wire.command(kind, stamp=time.time(), sequence=self._next_seq(key), **fields)
         pub.put(bytes(self._signed(msg, key)))
 
     def close(self) -> None:
@@ -278,6 +313,21 @@ class _Latest:
         self.payload: bytes | None = None
         self.count = 0
         self.arrived = 0.0
+        self.cond = threading.Condition()
+
+    def update(self, payload: bytes) -> None:
+        with self.cond:
+            self.payload = payload
+            self.count += 1
+            self.arrived = time.monotonic()
+            self.cond.notify_all()
+
+    def get(self, first_wait_s: float) -> tuple[bytes | None, int, float]:
+        """(payload, count, arrival time); waits up to ``first_wait_s`` for the very first one."""
+        with self.cond:
+            if self.payload is None:
+                self.cond.wait_for(lambda: self.payload is not None, first_wait_s)
+            return self.payload, self.count, self.arrived
 
 
 class _RemoteMixin:
@@ -339,8 +389,14 @@ class _RemoteMixin:
     def health(self) -> Health:
         h: Health = super().health()  # type: ignore[misc]
         if self.link.lost:
-            return Health(h.name, h.kind, LifecycleState.ERROR, f"remote device {self.link.keys.base} lost",
-                          h.counters, h.estop)
+            return Health(
+                h.name,
+                h.kind,
+                LifecycleState.ERROR,
+                f"remote device {self.link.keys.base} lost",
+                h.counters,
+                h.estop,
+            )
         return h
 
     def remote_health(self) -> dict[str, Any]:
@@ -368,53 +424,37 @@ def _link_for(name: str, params: RemoteParams, ctx: Any, kind: str) -> tuple[Rem
         raise ConfigError(ctx.source, f"devices.{name}.backend", f"{keys.base} is a {got!r}, not a {kind}")
     if info.get("wire_version") != wire.WIRE_VERSION:
         link.close()
-        raise ConfigError(ctx.source, f"devices.{name}", f"{keys.base} speaks wire version "
-                                                         f"{info.get('wire_version')}, this build {wire.WIRE_VERSION}")
+        raise ConfigError(
+            ctx.source,
+            f"devices.{name}",
+            f"{keys.base} speaks wire version {info.get('wire_version')}, this build {wire.WIRE_VERSION}",
+        )
     return link, info
 
 
-# -- joint-state based proxies ---------------------------------------------------------------------
-class _JointStateMixin(_RemoteMixin):
-    _js: _Latest
-    _js_lock: threading.Lock
+# -- motion proxies ----------------------------------------------------------------------------------
+class _MotionMixin(_RemoteMixin):
+    """Stop and e-stop of a remote motion device."""
 
-    def _init_joint_state(self) -> None:
-        self._js = _Latest()
-        self._js_lock = threading.Lock()
-        self._js_value: JointState | None = None
-        self._js_decoded = -1
-        self.link.subscribe("joint_state", self._on_joint_state)
-
-    def _on_joint_state(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        with self._js_lock:
-            self._js.payload = payload
-            self._js.count += 1
-            self._js.arrived = time.monotonic()
-
-    def _latest_joint_state(self) -> JointState:
-        self.link.check()
-        with self._js_lock:
-            payload, count, arrived = self._js.payload, self._js.count, self._js.arrived
-            if count == self._js_decoded and self._js_value is not None:
-                value: JointState | None = self._js_value
-            else:
-                value = None
-        if payload is None:
-            raise DeviceTimeout(self.name, "no joint state received yet")
-        age = time.monotonic() - arrived
-        if age > self.link.params.stale_timeout_s:
-            raise DeviceTimeout(self.name, f"joint state is {age:.2f} s old (server stalled?)")
-        if value is None:
+    def estop(self, reason: str = "e-stop requested") -> None:
+        """Latch the e-stop here *and* on the served device (which then refuses every command)."""
+        super().estop(reason)  # type: ignore[misc]
+        if self.link.alive and not self.link.lost:
             try:
-                value = wire.decode_joint_state(wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE * 4,
-                                                            source=self.name), self.name)
-            except ProtocolError:
-                self.count("bad_states")  # type: ignore[attr-defined]
-                raise
-            with self._js_lock:
-                self._js_value, self._js_decoded = value, count
-        return value
+                self.link.send(Kind.ESTOP, text=reason)
+            except Exception as exc:  # the local latch and the stop already hold
+                log.warning("%s: forwarding the e-stop failed: %s", self.name, exc)
+
+    def reset_estop(self) -> None:
+        super().reset_estop()  # type: ignore[misc]
+        self.link.check()
+        self.link.send(Kind.RESET_ESTOP)
+
+    def _on_back(self) -> None:
+        super()._on_back()
+        latch = self.estop_latch  # type: ignore[attr-defined]
+        if latch.active:  # a restarted device latches again what this side still holds
+            self.link.send(Kind.ESTOP, text=latch.reason or "e-stop")
 
     def _send_stop(self) -> None:
         if self.link.lost or not self.link.alive:
@@ -425,11 +465,45 @@ class _JointStateMixin(_RemoteMixin):
             log.warning("%s: sending stop failed: %s", self.name, exc)
 
 
+class _JointStateMixin(_MotionMixin):
+    _js: _Latest
+
+    def _init_joint_state(self) -> None:
+        self._js = _Latest()
+        self._js_value: tuple[int, JointState] | None = None
+        self.link.subscribe("joint_state", lambda sample: self._js.update(sample.payload.to_bytes()))
+
+    def _latest_joint_state(self) -> JointState:
+        self.link.check()
+        payload, count, arrived = self._js.get(self.link.params.stale_timeout_s)
+        if payload is None:
+            raise DeviceTimeout(self.name, "no joint state received yet")
+        age = time.monotonic() - arrived
+        if age > self.link.params.stale_timeout_s:
+            raise DeviceTimeout(self.name, f"joint state is {age:.2f} s old (server stalled?)")
+        cached = self._js_value
+        if cached is not None and cached[0] == count:
+            return cached[1]
+        try:
+            value = wire.decode_joint_state(
+                wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE * 4, source=self.name), self.name
+            )
+        except ProtocolError:
+            self.count("bad_states")  # type: ignore[attr-defined]
+            raise
+        self._js_value = (count, value)
+        return value
+
+
 def _joint_limits(info: dict[str, Any], name: str) -> JointLimits:
     try:
         lim = info["limits"]
-        return JointLimits(np.array(lim["q_min"]), np.array(lim["q_max"]), np.array(lim["qd_max"]),
-                           None if lim.get("qdd_max") is None else np.array(lim["qdd_max"]))
+        return JointLimits(
+            np.array(lim["q_min"]),
+            np.array(lim["q_max"]),
+            np.array(lim["qd_max"]),
+            None if lim.get("qdd_max") is None else np.array(lim["qdd_max"]),
+        )
     except (KeyError, TypeError, ValueError) as exc:
         raise ProtocolError(name, f"the device sent unusable joint limits: {exc}") from None
 
@@ -441,7 +515,10 @@ class RemoteArm(_JointStateMixin, Arm):
         model = chain_from_dict(info["model"])
         cl = info.get("cartesian_limits") or {}
         super().__init__(
-            name, model, clock, float(info.get("watchdog_timeout_s", 0.1)),
+            name,
+            model,
+            clock,
+            float(info.get("watchdog_timeout_s", 0.1)),
             CartesianLimits(float(cl.get("linear_speed", 0.2)), float(cl.get("angular_speed", 0.7))),
             _joint_limits(info, name),
         )
@@ -500,38 +577,37 @@ class RemotePanTilt(_JointStateMixin, PanTilt):
         self._remote_deactivate()
 
 
-class RemoteWheeledBase(_RemoteMixin, WheeledBase):
+class RemoteWheeledBase(_MotionMixin, WheeledBase):
     """A differential-drive base served by another process, reached over Zenoh."""
 
     def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
-        super().__init__(name, clock, float(info.get("watchdog_timeout_s", 0.1)),
-                         float(info.get("max_linear", 1.0)), float(info.get("max_angular", 1.5)))
+        super().__init__(
+            name,
+            clock,
+            float(info.get("watchdog_timeout_s", 0.1)),
+            float(info.get("max_linear", 1.0)),
+            float(info.get("max_angular", 1.5)),
+        )
         self._init_remote(link, info)
         self._odo = _Latest()
-        self._odo_lock = threading.Lock()
-        link.subscribe("odometry", self._on_odometry)
+        link.subscribe("odometry", lambda sample: self._odo.update(sample.payload.to_bytes()))
 
     @classmethod
     def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteWheeledBase:
         link, info = _link_for(name, params, ctx, cls.kind)
         return cls(name, link, info, ctx.clock)
 
-    def _on_odometry(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        with self._odo_lock:
-            self._odo.payload, self._odo.count, self._odo.arrived = payload, self._odo.count + 1, time.monotonic()
-
     def _read_odometry(self) -> WheelOdometry:
         self.link.check()
-        with self._odo_lock:
-            payload, arrived = self._odo.payload, self._odo.arrived
+        payload, _count, arrived = self._odo.get(self.link.params.stale_timeout_s)
         if payload is None:
             raise DeviceTimeout(self.name, "no odometry received yet")
         if time.monotonic() - arrived > self.link.params.stale_timeout_s:
             raise DeviceTimeout(self.name, "odometry is stale (server stalled?)")
         try:
-            return wire.decode_odometry(wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE, source=self.name),
-                                        self.name)
+            return wire.decode_odometry(
+                wire.decode(payload, max_size=wire.COMMAND_MAX_SIZE, source=self.name), self.name
+            )
         except ProtocolError:
             self.count("bad_states")
             raise
@@ -541,12 +617,7 @@ class RemoteWheeledBase(_RemoteMixin, WheeledBase):
         self.link.send(Kind.BASE_VELOCITY, velocity=[v, omega])
 
     def _write_stop(self) -> None:
-        if self.link.lost or not self.link.alive:
-            return
-        try:
-            self.link.send(Kind.STOP)
-        except Exception as exc:
-            log.warning("%s: sending stop failed: %s", self.name, exc)
+        self._send_stop()
 
     def _deactivate(self) -> None:
         super()._deactivate()
@@ -557,8 +628,9 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     """A depth camera served by another process, reached over Zenoh.
 
     ``read(timeout)`` returns the next frame that arrived after the previous ``read`` (it waits for
-    one, up to ``timeout``, default ``frame_timeout_s``), decoded into a :class:`DepthFrame` with
-    writable arrays. Malformed frames are counted (``bad_frames``) and skipped.
+    one, up to ``timeout``, default ``frame_timeout_s``), decoded into a :class:`DepthFrame` whose
+    arrays are read-only views of the received message (``writable_frames: true`` copies them).
+    Malformed frames are counted (``bad_frames``) and skipped.
     """
 
     def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
@@ -577,8 +649,15 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     def _parse_intrinsics(self, info: dict[str, Any]) -> CameraIntrinsics:
         try:
             k = info["intrinsics"]
-            return CameraIntrinsics(float(k["fx"]), float(k["fy"]), float(k["cx"]), float(k["cy"]),
-                                    int(k["width"]), int(k["height"]), tuple(k.get("distortion", ())))
+            return CameraIntrinsics(
+                float(k["fx"]),
+                float(k["fy"]),
+                float(k["cx"]),
+                float(k["cy"]),
+                int(k["width"]),
+                int(k["height"]),
+                tuple(k.get("distortion", ())),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ProtocolError(self.name, f"the device sent unusable intrinsics: {exc}") from None
 
@@ -632,8 +711,13 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
                 payload, self._returned = self._frame.payload, self._frame.count
             assert payload is not None
             try:
-                msg = wire.decode(payload, max_size=self.max_frame_bytes, kinds=frozenset({Kind.DEPTH_FRAME}),
-                                  copy=True, source=self.name)
+                msg = wire.decode(
+                    payload,
+                    max_size=self.max_frame_bytes,
+                    kinds=frozenset({Kind.DEPTH_FRAME}),
+                    copy=self.link.params.writable_frames,
+                    source=self.name,
+                )
                 frame = wire.decode_depth_frame(msg, self.name)
             except ProtocolError as exc:
                 self.count("bad_frames")
@@ -641,8 +725,12 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
                 continue
             if frame.depth.shape != self._intrinsics.shape:
                 self.count("bad_frames")
-                log.warning("%s: frame of shape %s, expected %s; dropped", self.name, frame.depth.shape,
-                            self._intrinsics.shape)
+                log.warning(
+                    "%s: frame of shape %s, expected %s; dropped",
+                    self.name,
+                    frame.depth.shape,
+                    self._intrinsics.shape,
+                )
                 continue
             return frame
 
@@ -669,8 +757,9 @@ class RemoteImu(_RemoteMixin, Imu):
 
     def _on_samples(self, sample: zenoh.Sample) -> None:
         try:
-            samples = wire.decode_imu_samples(wire.decode(sample.payload.to_bytes(), max_size=8 * 1024 * 1024,
-                                                          source=self.name), self.name)
+            samples = wire.decode_imu_samples(
+                wire.decode(sample.payload.to_bytes(), max_size=8 * 1024 * 1024, source=self.name), self.name
+            )
         except ProtocolError as exc:
             with self._imu_lock:
                 self.count("bad_frames")

@@ -5,15 +5,17 @@ not allowed at the network layer, silently. This module is the second layer, in 
 which can count and log what it refuses: every command (and every lifecycle or controller query)
 carries a trailer that names its sender and proves it knows that user's Zenoh password::
 
-    user length u8 | user (UTF-8) | nonce 8 bytes | wall time f64 | mac 16 bytes
+    user length u8 | user (UTF-8) | nonce 8 bytes | counter u64 | wall time f64 | mac 16 bytes
 
-    mac = HMAC-SHA256(k_user, message-with-flag | user length | user | nonce | wall time | key expr)[:16]
+    mac = HMAC-SHA256(k_user, message-with-flag | trailer up to the mac | key expr)[:16]
     k_user = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
 
 The key expression the command was sent on is part of the mac, so a command for one device can
-not be replayed onto another. The device keeps the last sequence number seen per (user, nonce)
-and refuses repeats, and refuses commands whose wall time is further than ``max_age_s`` from its
-own (clocks of different machines must be synchronised, e.g. with NTP, to within that).
+not be replayed onto another. The nonce is drawn once per signer (sender session) and the counter
+counts its signed messages per key expression: the device keeps the last counter seen per (user,
+nonce, key expression) and refuses repeats, and refuses commands whose wall time is further than
+``max_age_s`` from its own (clocks of different machines must be synchronised, e.g. with NTP, to
+within that). The header's own sequence number keeps its meaning (e.g. a frame's sequence).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import hmac
 import logging
 import os
 import struct
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Iterable, Mapping
@@ -34,9 +37,9 @@ from hal.transport.wire import FLAG_SIGNED, Message
 log = logging.getLogger(__name__)
 
 MAC_SIZE = 16
-_TAIL = struct.Struct("<8sd")
+_TAIL = struct.Struct("<8sQd")
 _CONTEXT = b"depthservo/command/v1"
-_MAX_NONCES = 256
+_MAX_NONCES = 1024
 
 
 class AccessDenied(DeviceError):
@@ -75,10 +78,15 @@ class Signer:
             raise ConfigError("", "transport.auth.user", "must be 1 to 255 bytes")
         self._key = _key(user, password)
         self.nonce = os.urandom(8)
+        self._counters: dict[str, int] = {}
+        self._lock = threading.Lock()
 
     def sign(self, message: bytearray, key_expr: str) -> bytearray:
+        """Set the signed flag and append the trailer (in place; returns ``message``)."""
+        with self._lock:
+            self._counters[key_expr] = counter = self._counters.get(key_expr, 0) + 1
         message[4] |= FLAG_SIGNED
-        tail = bytes([len(self._user)]) + self._user + _TAIL.pack(self.nonce, time.time())
+        tail = bytes([len(self._user)]) + self._user + _TAIL.pack(self.nonce, counter, time.time())
         mac = hmac.new(self._key, bytes(message) + tail + key_expr.encode(), hashlib.sha256).digest()
         message += tail + mac[:MAC_SIZE]
         return message
@@ -91,7 +99,7 @@ class Verifier:
         self._keys = {u: _key(u, p) for u, p in users.items()}
         self.allowed = frozenset(allowed)
         self.max_age_s = max_age_s
-        self._last_seq: OrderedDict[tuple[str, bytes], int] = OrderedDict()
+        self._last_seq: OrderedDict[tuple[str, bytes, str], int] = OrderedDict()
 
     def verify(self, msg: Message, key_expr: str, device: str = "device") -> str:
         """The sender's user name, or :class:`AccessDenied` saying why the command is refused."""
@@ -107,7 +115,7 @@ class Verifier:
             user = tr[1 : 1 + n].decode("utf-8")
         except UnicodeDecodeError:
             raise AccessDenied(device, "sender name is not UTF-8") from None
-        nonce, sent = _TAIL.unpack_from(tr, 1 + n)
+        nonce, counter, sent = _TAIL.unpack_from(tr, 1 + n)
         key = self._keys.get(user)
         if key is None:
             raise AccessDenied(device, f"unknown sender {user!r}")
@@ -116,14 +124,18 @@ class Verifier:
         if not hmac.compare_digest(mac, tr[-MAC_SIZE:]):
             raise AccessDenied(device, f"bad signature for sender {user!r}")
         if user not in self.allowed:
-            raise AccessDenied(device, f"sender {user!r} may not command (allowed: {', '.join(sorted(self.allowed))})")
+            raise AccessDenied(
+                device, f"sender {user!r} may not command (allowed: {', '.join(sorted(self.allowed))})"
+            )
         if abs(time.time() - sent) > self.max_age_s:
-            raise AccessDenied(device, f"command from {user!r} is {time.time() - sent:.1f} s old (stale or replayed)")
-        slot = (user, nonce)
+            raise AccessDenied(
+                device, f"command from {user!r} is {time.time() - sent:.1f} s old (stale or replayed)"
+            )
+        slot = (user, nonce, key_expr)
         last = self._last_seq.get(slot)
-        if last is not None and msg.sequence <= last:
-            raise AccessDenied(device, f"replayed command from {user!r} (sequence {msg.sequence} <= {last})")
-        self._last_seq[slot] = msg.sequence
+        if last is not None and counter <= last:
+            raise AccessDenied(device, f"replayed command from {user!r} (counter {counter} <= {last})")
+        self._last_seq[slot] = counter
         self._last_seq.move_to_end(slot)
         while len(self._last_seq) > _MAX_NONCES:
             self._last_seq.popitem(last=False)

@@ -48,6 +48,7 @@ from hal.transport import wire
 from hal.transport.security import AccessDenied, Verifier
 from hal.transport.session import DeviceKeys
 from hal.transport.wire import Kind, Role
+from hal.types import DepthFrame
 
 log = logging.getLogger(__name__)
 
@@ -84,15 +85,22 @@ class RateLimitedLog:
 
 
 class Outbox:
-    """A bounded queue of (publisher, payload) sent by one thread; overruns drop the oldest."""
+    """A bounded queue of (publisher, payload) sent by one thread; overruns drop the oldest.
+
+    A payload is bytes, or a :class:`DepthFrame` that the outbox thread encodes into a buffer it
+    reuses for every frame of that publisher (Zenoh copies the payload during ``put``).
+    """
 
     def __init__(self, name: str, on_overrun: Callable[[], None]) -> None:
-        self._q: queue.Queue[tuple[zenoh.Publisher, bytes | bytearray] | None] = queue.Queue(_OUTBOX)
+        self._q: queue.Queue[tuple[zenoh.Publisher, bytes | bytearray | DepthFrame] | None] = queue.Queue(
+            _OUTBOX
+        )
         self._on_overrun = on_overrun
+        self._buffers: dict[int, bytearray] = {}
         self._thread = threading.Thread(target=self._run, name=f"outbox-{name}", daemon=True)
         self._thread.start()
 
-    def put(self, publisher: zenoh.Publisher, payload: bytes | bytearray) -> None:
+    def put(self, publisher: zenoh.Publisher, payload: bytes | bytearray | DepthFrame) -> None:
         while True:
             try:
                 self._q.put_nowait((publisher, payload))
@@ -111,7 +119,12 @@ class Outbox:
                 return
             pub, payload = item
             try:
-                pub.put(bytes(payload))
+                if isinstance(payload, DepthFrame):
+                    buf = wire.encode_depth_frame(payload, self._buffers.get(id(pub)))
+                    self._buffers[id(pub)] = buf
+                    pub.put(buf)
+                else:
+                    pub.put(payload)
             except Exception as exc:  # a closed session while shutting down
                 log.debug("outbox: put failed: %s", exc)
 
@@ -128,8 +141,15 @@ def chain_to_dict(model: DHChain) -> dict[str, Any]:
     return {
         "name": model.name,
         "joints": [
-            {"a": j.a, "d": j.d, "alpha": j.alpha, "theta_offset": j.theta_offset,
-             "q_min": j.q_min, "q_max": j.q_max, "qd_max": j.qd_max}
+            {
+                "a": j.a,
+                "d": j.d,
+                "alpha": j.alpha,
+                "theta_offset": j.theta_offset,
+                "q_min": j.q_min,
+                "q_max": j.q_max,
+                "qd_max": j.qd_max,
+            }
             for j in model.joints
         ],
         "base_T_0": model.base_T_0.tolist(),
@@ -140,20 +160,33 @@ def chain_to_dict(model: DHChain) -> dict[str, Any]:
 def describe(device: Device, backend: str = "", rig: str = "") -> dict[str, Any]:
     """The info reply of a device: kind, limits, model, intrinsics, rate, watchdog."""
     info: dict[str, Any] = {
-        "name": device.name, "kind": device.kind, "backend": backend, "rig": rig,
-        "wire_version": wire.WIRE_VERSION, "state": device.state.value,
+        "name": device.name,
+        "kind": device.kind,
+        "backend": backend,
+        "rig": rig,
+        "wire_version": wire.WIRE_VERSION,
+        "state": device.state.value,
     }
     if isinstance(device, DepthCamera):
         k = device.intrinsics
-        info["intrinsics"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
-                              "height": k.height, "distortion": list(k.distortion)}
+        info["intrinsics"] = {
+            "fx": k.fx,
+            "fy": k.fy,
+            "cx": k.cx,
+            "cy": k.cy,
+            "width": k.width,
+            "height": k.height,
+            "distortion": list(k.distortion),
+        }
         info["rate_hz"] = float(device.rate_hz)
     if isinstance(device, MotionDevice):
         info["watchdog_timeout_s"] = device.watchdog.timeout
     if isinstance(device, JointVelocityDevice):
         lim = device.limits
         info["limits"] = {
-            "q_min": lim.q_min.tolist(), "q_max": lim.q_max.tolist(), "qd_max": lim.qd_max.tolist(),
+            "q_min": lim.q_min.tolist(),
+            "q_max": lim.q_max.tolist(),
+            "qd_max": lim.qd_max.tolist(),
             "qdd_max": None if lim.qdd_max is None else lim.qdd_max.tolist(),
         }
         info["dof"] = lim.dof
@@ -171,8 +204,14 @@ def describe(device: Device, backend: str = "", rig: str = "") -> dict[str, Any]
 
 def health_dict(device: Device) -> dict[str, Any]:
     h = device.health()
-    return {"name": h.name, "kind": h.kind, "state": h.state.value, "last_error": h.last_error,
-            "counters": dict(h.counters), "estop": h.estop}
+    return {
+        "name": h.name,
+        "kind": h.kind,
+        "state": h.state.value,
+        "last_error": h.last_error,
+        "counters": dict(h.counters),
+        "estop": h.estop,
+    }
 
 
 @dataclass
@@ -267,7 +306,9 @@ class DeviceServer:
             self._dropped = self._overruns = 0
         if dropped:
             self.device.count("dropped_commands", dropped)
-            self._log.warning("dropped", "%s: command queue full, %d commands dropped", self.device.name, dropped)
+            self._log.warning(
+                "dropped", "%s: command queue full, %d commands dropped", self.device.name, dropped
+            )
         if overruns:
             self.device.count("publish_overruns", overruns)
 
@@ -300,8 +341,9 @@ class DeviceServer:
             self._reject("bad_commands", f"oversize payload of {item.size} bytes on {item.key}")
             return
         try:
-            msg = wire.decode(item.payload, max_size=wire.COMMAND_MAX_SIZE, kinds=wire.COMMAND_KINDS,
-                              source=dev.name)
+            msg = wire.decode(
+                item.payload, max_size=wire.COMMAND_MAX_SIZE, kinds=wire.COMMAND_KINDS, source=dev.name
+            )
         except ProtocolError as exc:
             self._reject("bad_commands", f"{exc} (on {item.key})")
             return
@@ -372,8 +414,17 @@ class DeviceServer:
                 elif what == "intrinsics":
                     reply = info.get("intrinsics") or {}
                 else:
-                    reply = {k: info[k] for k in ("limits", "cartesian_limits", "max_linear", "max_angular",
-                                                  "watchdog_timeout_s") if k in info}
+                    reply = {
+                        k: info[k]
+                        for k in (
+                            "limits",
+                            "cartesian_limits",
+                            "max_linear",
+                            "max_angular",
+                            "watchdog_timeout_s",
+                        )
+                        if k in info
+                    }
             query.reply(key, bytes(wire.encode_json(reply)))
         except DepthServoError as exc:
             query.reply_err(bytes(wire.encode_json({"error": str(exc), "type": type(exc).__name__})))
@@ -388,8 +439,12 @@ class DeviceServer:
             self._reject("bad_commands", "lifecycle query without a valid payload")
             raise ProtocolError(dev.name, "lifecycle query needs a LIFECYCLE message")
         try:
-            msg = wire.decode(payload.to_bytes(), max_size=wire.COMMAND_MAX_SIZE,
-                              kinds=frozenset({Kind.LIFECYCLE}), source=dev.name)
+            msg = wire.decode(
+                payload.to_bytes(),
+                max_size=wire.COMMAND_MAX_SIZE,
+                kinds=frozenset({Kind.LIFECYCLE}),
+                source=dev.name,
+            )
         except ProtocolError as exc:
             self._reject("bad_commands", str(exc))
             raise
@@ -398,7 +453,9 @@ class DeviceServer:
         transition = msg.text()
         if transition not in LIFECYCLE_TRANSITIONS:
             self._reject("bad_commands", f"unknown transition {transition!r}")
-            raise ProtocolError(dev.name, f"unknown transition {transition!r} (allowed: {LIFECYCLE_TRANSITIONS})")
+            raise ProtocolError(
+                dev.name, f"unknown transition {transition!r} (allowed: {LIFECYCLE_TRANSITIONS})"
+            )
         log.info("%s: remote %s", dev.name, transition)
         if transition == "activate":
             if dev.state == LifecycleState.ERROR:
@@ -428,7 +485,9 @@ class DeviceServer:
         try:
             if isinstance(dev, JointVelocityDevice):
                 self._state_seq += 1
-                self.outbox.put(self._pubs["joint_state"], wire.encode_joint_state(dev.joint_state(), self._state_seq))
+                self.outbox.put(
+                    self._pubs["joint_state"], wire.encode_joint_state(dev.joint_state(), self._state_seq)
+                )
             elif isinstance(dev, WheeledBase):
                 self._state_seq += 1
                 self.outbox.put(self._pubs["odometry"], wire.encode_odometry(dev.odometry(), self._state_seq))
@@ -467,7 +526,7 @@ class DeviceServer:
         if stamp == self._last_frame_stamp:
             return  # the camera had no new frame yet
         self._last_frame_stamp = stamp
-        self.outbox.put(self._pubs["depth"], wire.encode_depth_frame(frame))
+        self.outbox.put(self._pubs["depth"], frame)
 
     def start_camera_thread(self) -> None:
         """Hardware cameras block in read(): give each its own thread."""
@@ -544,11 +603,18 @@ class RigServer:
         names = list(devices) if devices else list(rig.devices)
         unknown = [n for n in names if n not in rig.devices]
         if unknown:
-            raise DepthServoError(f"serve: no device {unknown} in rig {rig.config.name!r} "
-                                  f"(devices: {', '.join(rig.devices)})")
+            raise DepthServoError(
+                f"serve: no device {unknown} in rig {rig.config.name!r} (devices: {', '.join(rig.devices)})"
+            )
         self.servers = [
-            DeviceServer(session, DeviceKeys(namespace, n), rig.devices[n],
-                         backend=rig.config.devices[n].backend, rig_name=rig.config.name, verifier=verifier)
+            DeviceServer(
+                session,
+                DeviceKeys(namespace, n),
+                rig.devices[n],
+                backend=rig.config.devices[n].backend,
+                rig_name=rig.config.name,
+                verifier=verifier,
+            )
             for n in names
         ]
         self._wall = WallClock()

@@ -235,7 +235,12 @@ def zenoh_config(
     if transport.tls is not None:
         t = transport.tls
         tls: dict[str, Any] = {"root_ca_certificate": t.root_ca_certificate}
-        for name in ("connect_certificate", "connect_private_key", "listen_certificate", "listen_private_key"):
+        for name in (
+            "connect_certificate",
+            "connect_private_key",
+            "listen_certificate",
+            "listen_private_key",
+        ):
             value = getattr(t, name)
             if value is not None:
                 tls[name] = value
@@ -284,7 +289,8 @@ def verifier_for(transport: TransportConfig) -> Verifier | None:
     a = transport.auth
     if a is None or a.dictionary_file is None:
         raise ConfigError(
-            "", "transport.auth.dictionary_file",
+            "",
+            "transport.auth.dictionary_file",
             "access_control.command_publishers needs a user dictionary on the node that checks commands",
         )
     return Verifier(read_dictionary(a.dictionary_file), access.command_publishers, access.max_command_age_s)

@@ -160,7 +160,8 @@ _KIND_BY_CODE = {int(k): k for k in Kind}
 _ROLE_BY_CODE = {int(r): r for r in Role}
 #: kind -> role code -> (dtype, ndim); and the required role codes of each kind
 _SPEC_FAST: dict[Kind, dict[int, tuple[np.dtype[Any], int]]] = {
-    kind: {int(r): (spec.np_dtype, spec.ndim) for r, spec in schema.items()} for kind, schema in SCHEMAS.items()
+    kind: {int(r): (spec.np_dtype, spec.ndim) for r, spec in schema.items()}
+    for kind, schema in SCHEMAS.items()
 }
 _REQUIRED: dict[Kind, frozenset[int]] = {
     kind: frozenset(int(r) for r, spec in schema.items() if spec.required) for kind, schema in SCHEMAS.items()
@@ -210,41 +211,32 @@ def encode(
     ``out``: a buffer to reuse when it has exactly the right size (saves allocating and
     page-faulting a fresh buffer for every frame); the returned buffer is then ``out``.
     """
-    arrays = arrays or {}
-    fid = frame_id.encode("utf-8")
-    if len(fid) > MAX_FRAME_ID:
-        raise ProtocolError("wire", f"frame id longer than {MAX_FRAME_ID} bytes")
-    if len(arrays) > MAX_ARRAYS:
-        raise ProtocolError("wire", f"more than {MAX_ARRAYS} arrays")
     if not math.isfinite(stamp):
         raise ProtocolError("wire", "stamp must be finite")
-    descriptors = bytearray()
     blobs: list[NDArray[Any]] = []
-    for role, arr in arrays.items():
+    shapes: list[tuple[int, int, str, tuple[int, ...]]] = []
+    for role, arr in (arrays or {}).items():
         a = np.asarray(arr)
         code = _DTYPE_CODES.get(a.dtype.str)
         if code is None:
             code = _DTYPE_CODES.get(a.dtype.newbyteorder("<").str)
-        if code is None:
-            raise ProtocolError("wire", f"dtype {a.dtype} cannot be sent")
-        if a.ndim > MAX_NDIM:
-            raise ProtocolError("wire", f"arrays have at most {MAX_NDIM} dimensions")
-        descriptors += DESCRIPTOR.pack(code, a.ndim, int(role), 0)
-        descriptors += _SHAPES[a.ndim].pack(*a.shape)
-        blobs.append(a if a.flags.c_contiguous and a.dtype.str == DTYPES[code].str
-                     else np.ascontiguousarray(a, dtype=DTYPES[code]))
-    payload_len = sum(b.nbytes for b in blobs)
-    total = HEADER_SIZE + len(fid) + len(descriptors) + payload_len
-    if out is None or len(out) != total:
-        out = bytearray(total)
-    HEADER.pack_into(
-        out, 0, MAGIC, WIRE_VERSION, int(kind), flags, len(arrays), len(fid), sequence, stamp, payload_len, 0
-    )
-    pos = HEADER_SIZE
-    out[pos : pos + len(fid)] = fid
-    pos += len(fid)
-    out[pos : pos + len(descriptors)] = descriptors
-    pos += len(descriptors)
+            if code is None:
+                raise ProtocolError("wire", f"dtype {a.dtype} cannot be sent")
+        if not (a.flags.c_contiguous and a.dtype.str == DTYPES[code].str):
+            a = np.ascontiguousarray(a, dtype=DTYPES[code])
+        blobs.append(a)
+        shapes.append((int(role), code, a.dtype.str, a.shape))
+    key = (int(kind), flags, frame_id, tuple(shapes))
+    prefix = _PREFIX_CACHE.get(key)
+    if prefix is None:
+        prefix = _prefix(kind, flags, frame_id, shapes, sum(b.nbytes for b in blobs))
+    total = len(prefix) + sum(b.nbytes for b in blobs)
+    if out is None or len(out) != total or out[: len(prefix)] != prefix:
+        if out is None or len(out) != total:
+            out = bytearray(total)
+        out[: len(prefix)] = prefix
+    _SEQ_STAMP.pack_into(out, 8, sequence, stamp)
+    pos = len(prefix)
     view = memoryview(out)
     for b in blobs:
         n = b.nbytes
@@ -255,12 +247,111 @@ def encode(
     return out
 
 
+_SEQ_STAMP = struct.Struct("<Qd")
+#: (kind, flags, frame id, array layout) -> header (sequence and stamp zero), frame id, descriptors
+_PREFIX_CACHE: dict[tuple[Any, ...], bytes] = {}
+
+
+def _prefix(
+    kind: Kind,
+    flags: int,
+    frame_id: str,
+    shapes: list[tuple[int, int, str, tuple[int, ...]]],
+    payload_len: int,
+) -> bytes:
+    fid = frame_id.encode("utf-8")
+    if len(fid) > MAX_FRAME_ID:
+        raise ProtocolError("wire", f"frame id longer than {MAX_FRAME_ID} bytes")
+    if len(shapes) > MAX_ARRAYS:
+        raise ProtocolError("wire", f"more than {MAX_ARRAYS} arrays")
+    out = bytearray(
+        HEADER.pack(MAGIC, WIRE_VERSION, int(kind), flags, len(shapes), len(fid), 0, 0.0, payload_len, 0)
+    )
+    out += fid
+    for role, code, _dt, shape in shapes:
+        if len(shape) > MAX_NDIM:
+            raise ProtocolError("wire", f"arrays have at most {MAX_NDIM} dimensions")
+        out += DESCRIPTOR.pack(code, len(shape), role, 0)
+        out += _SHAPES[len(shape)].pack(*shape)
+    prefix = bytes(out)
+    if len(_PREFIX_CACHE) > 256:
+        _PREFIX_CACHE.clear()
+    _PREFIX_CACHE[(int(kind), flags, frame_id, tuple(shapes))] = prefix
+    return prefix
+
+
 # -- decoding ------------------------------------------------------------------------------------
 def peek_version(data: bytes) -> int | None:
     """Header version of ``data`` when it starts with the magic, else None."""
     if len(data) >= 3 and data[:2] == MAGIC:
         return data[2]
     return None
+
+
+_Descs = list[tuple[np.dtype[Any], tuple[int, ...], int, int]]
+#: (kind, n arrays, frame id length, payload length) -> (frame id + descriptor bytes, frame id, layout, end)
+_LAYOUT_CACHE: dict[tuple[int, int, int, int], tuple[bytes, str, _Descs, int]] = {}
+
+
+def _parse_layout(
+    buf: bytes | memoryview,
+    size: int,
+    kind: Kind,
+    n_arrays: int,
+    fid_len: int,
+    payload_len: int,
+    max_size: int,
+    source: str,
+) -> tuple[str, _Descs, int]:
+    """Frame id and array descriptors, checked against the kind's schema and the size bounds."""
+    pos = HEADER_SIZE
+    if pos + fid_len > size:
+        raise ProtocolError(source, "truncated frame id")
+    try:
+        frame_id = bytes(buf[pos : pos + fid_len]).decode("utf-8") if fid_len else ""
+    except UnicodeDecodeError:
+        raise ProtocolError(source, "frame id is not valid UTF-8") from None
+    pos += fid_len
+    descs: _Descs = []
+    seen: set[int] = set()
+    total = 0
+    schema = _SPEC_FAST[kind]
+    for _ in range(n_arrays):
+        if pos + DESCRIPTOR.size > size:
+            raise ProtocolError(source, "truncated array descriptor")
+        code, ndim, role_code, _r = DESCRIPTOR.unpack_from(buf, pos)
+        pos += DESCRIPTOR.size
+        dt = DTYPES.get(code)
+        if dt is None or ndim > MAX_NDIM:
+            raise ProtocolError(source, f"bad array descriptor (dtype code {code}, ndim {ndim})")
+        if pos + 4 * ndim > size:
+            raise ProtocolError(source, "truncated array shape")
+        shape = _SHAPES[ndim].unpack_from(buf, pos)
+        pos += 4 * ndim
+        spec = schema.get(role_code)
+        if spec is None:
+            role = _ROLE_BY_CODE.get(role_code)
+            raise ProtocolError(source, f"{kind.name} has no {role.name if role else role_code} array")
+        if role_code in seen:
+            raise ProtocolError(source, f"duplicate {_ROLE_BY_CODE[role_code].name} array")
+        seen.add(role_code)
+        if dt != spec[0] or ndim != spec[1]:
+            raise ProtocolError(
+                source, f"{_ROLE_BY_CODE[role_code].name}: {dt}/{ndim}-D, expected {spec[0]}/{spec[1]}-D"
+            )
+        count = 1
+        for d in shape:
+            count *= d
+        total += count * dt.itemsize
+        if total > max_size:
+            raise ProtocolError(source, "declared arrays exceed the size limit")
+        descs.append((dt, shape, role_code, count))
+    if not _REQUIRED[kind] <= seen:
+        missing = ", ".join(_ROLE_BY_CODE[r].name for r in sorted(_REQUIRED[kind] - seen))
+        raise ProtocolError(source, f"{kind.name} lacks {missing}")
+    if total != payload_len:
+        raise ProtocolError(source, f"payload length {payload_len} differs from arrays ({total} bytes)")
+    return frame_id, descs, pos
 
 
 def decode(
@@ -298,53 +389,17 @@ def decode(
         raise ProtocolError(source, "header counts out of bounds")
     if not math.isfinite(stamp):
         raise ProtocolError(source, "stamp is not finite")
-    pos = HEADER_SIZE
-    if pos + fid_len > size:
-        raise ProtocolError(source, "truncated frame id")
-    try:
-        frame_id = bytes(buf[pos : pos + fid_len]).decode("utf-8") if fid_len else ""
-    except UnicodeDecodeError:
-        raise ProtocolError(source, "frame id is not valid UTF-8") from None
-    pos += fid_len
-    descs: list[tuple[np.dtype[Any], tuple[int, ...], int, int]] = []
-    seen: set[int] = set()
-    total = 0
-    schema = _SPEC_FAST[kind]
-    for _ in range(n_arrays):
-        if pos + DESCRIPTOR.size > size:
-            raise ProtocolError(source, "truncated array descriptor")
-        code, ndim, role_code, _r = DESCRIPTOR.unpack_from(buf, pos)
-        pos += DESCRIPTOR.size
-        dt = DTYPES.get(code)
-        if dt is None or ndim > MAX_NDIM:
-            raise ProtocolError(source, f"bad array descriptor (dtype code {code}, ndim {ndim})")
-        if pos + 4 * ndim > size:
-            raise ProtocolError(source, "truncated array shape")
-        shape = _SHAPES[ndim].unpack_from(buf, pos)
-        pos += 4 * ndim
-        spec = schema.get(role_code)
-        if spec is None:
-            role = _ROLE_BY_CODE.get(role_code)
-            raise ProtocolError(source, f"{kind.name} has no {role.name if role else role_code} array")
-        if role_code in seen:
-            raise ProtocolError(source, f"duplicate {_ROLE_BY_CODE[role_code].name} array")
-        seen.add(role_code)
-        if dt != spec[0] or ndim != spec[1]:
-            raise ProtocolError(source, f"{_ROLE_BY_CODE[role_code].name}: {dt}/{ndim}-D, expected "
-                                        f"{spec[0]}/{spec[1]}-D")
-        count = 1
-        for d in shape:
-            count *= d
-        nbytes = count * dt.itemsize
-        total += nbytes
-        if total > max_size:
-            raise ProtocolError(source, "declared arrays exceed the size limit")
-        descs.append((dt, shape, role_code, count))
-    if not _REQUIRED[kind] <= seen:
-        missing = ", ".join(_ROLE_BY_CODE[r].name for r in sorted(_REQUIRED[kind] - seen))
-        raise ProtocolError(source, f"{kind.name} lacks {missing}")
-    if total != payload_len:
-        raise ProtocolError(source, f"payload length {payload_len} differs from arrays ({total} bytes)")
+    lkey = (kind_code, n_arrays, fid_len, payload_len)
+    cached = _LAYOUT_CACHE.get(lkey)
+    if cached is not None and size >= cached[3] and buf[HEADER_SIZE : cached[3]] == cached[0]:
+        _, frame_id, descs, pos = cached  # the same layout as a message already validated
+    else:
+        frame_id, descs, pos = _parse_layout(
+            buf, size, kind, n_arrays, fid_len, payload_len, max_size, source
+        )
+        if len(_LAYOUT_CACHE) > 256:
+            _LAYOUT_CACHE.clear()
+        _LAYOUT_CACHE[lkey] = (bytes(buf[HEADER_SIZE:pos]), frame_id, descs, pos)
     end = pos + payload_len
     if end > size:
         raise ProtocolError(source, f"truncated payload: {size - pos} of {payload_len} bytes")
@@ -377,7 +432,12 @@ def encode_depth_frame(frame: DepthFrame, out: bytearray | None = None) -> bytea
     if frame.color is not None:
         arrays[Role.COLOR] = frame.color
     return encode(
-        Kind.DEPTH_FRAME, arrays, stamp=frame.timestamp, frame_id=frame.frame_id, sequence=frame.sequence, out=out
+        Kind.DEPTH_FRAME,
+        arrays,
+        stamp=frame.timestamp,
+        frame_id=frame.frame_id,
+        sequence=frame.sequence,
+        out=out,
     )
 
 
@@ -396,15 +456,25 @@ def decode_depth_frame(msg: Message, source: str = "wire") -> DepthFrame:
         intr = _INTRINSICS_CACHE.get(key)
         if intr is None:
             intr = CameraIntrinsics(
-                float(k[0]), float(k[1]), float(k[2]), float(k[3]), int(depth.shape[1]), int(depth.shape[0]),
+                float(k[0]),
+                float(k[1]),
+                float(k[2]),
+                float(k[3]),
+                int(depth.shape[1]),
+                int(depth.shape[0]),
                 tuple(float(d) for d in k[4:]),
             )
             if len(_INTRINSICS_CACHE) > 16:
                 _INTRINSICS_CACHE.clear()
             _INTRINSICS_CACHE[key] = intr
         return DepthFrame(
-            depth, intr, msg.stamp, msg.frame_id, msg.sequence,
-            msg.arrays.get(Role.AMPLITUDE), msg.arrays.get(Role.COLOR),
+            depth,
+            intr,
+            msg.stamp,
+            msg.frame_id,
+            msg.sequence,
+            msg.arrays.get(Role.AMPLITUDE),
+            msg.arrays.get(Role.COLOR),
         )
     except ValueError as exc:  # ValidationError is a ValueError
         raise ProtocolError(source, f"invalid depth frame: {exc}") from None
@@ -426,7 +496,11 @@ def decode_joint_state(msg: Message, source: str = "wire") -> JointState:
     try:
         names = tuple(names_arr.tobytes().decode("utf-8").split("\n")) if names_arr is not None else ()
         return JointState(
-            msg.arrays[Role.POSITION], msg.arrays[Role.VELOCITY], msg.stamp, msg.arrays.get(Role.EFFORT), names
+            msg.arrays[Role.POSITION],
+            msg.arrays[Role.VELOCITY],
+            msg.stamp,
+            msg.arrays.get(Role.EFFORT),
+            names,
         )
     except (ValueError, UnicodeDecodeError) as exc:
         raise ProtocolError(source, f"invalid joint state: {exc}") from None
@@ -458,7 +532,10 @@ def decode_odometry(msg: Message, source: str = "wire") -> WheelOdometry:
         extra = {n: float(v) for n, v in zip(names, vals, strict=True)}
     try:
         return WheelOdometry(
-            (int(ticks[0]), int(ticks[1])), *(float(v) for v in values), msg.stamp, extra  # type: ignore[arg-type]
+            (int(ticks[0]), int(ticks[1])),
+            *(float(v) for v in values),
+            msg.stamp,
+            extra,  # type: ignore[arg-type]
         )
     except ValueError as exc:
         raise ProtocolError(source, f"invalid odometry: {exc}") from None
@@ -470,7 +547,9 @@ def encode_imu_samples(samples: list[ImuSample], sequence: int = 0) -> bytearray
     acc = np.array([s.linear_acceleration for s in samples], dtype=np.float64).reshape(n, 3)
     times = np.array([s.timestamp for s in samples], dtype=np.float64)
     arrays: dict[Role, NDArray[Any]] = {
-        Role.ANGULAR_VELOCITY: gyro, Role.LINEAR_ACCELERATION: acc, Role.TIMES: times,
+        Role.ANGULAR_VELOCITY: gyro,
+        Role.LINEAR_ACCELERATION: acc,
+        Role.TIMES: times,
     }
     if any(s.orientation_xyzw is not None for s in samples):
         arrays[Role.ORIENTATION] = np.array(
@@ -478,8 +557,9 @@ def encode_imu_samples(samples: list[ImuSample], sequence: int = 0) -> bytearray
             dtype=np.float64,
         ).reshape(n, 4)
     frame_id = samples[0].frame_id if samples else "imu"
-    return encode(Kind.IMU_SAMPLES, arrays, stamp=float(times[-1]) if n else 0.0, frame_id=frame_id,
-                  sequence=sequence)
+    return encode(
+        Kind.IMU_SAMPLES, arrays, stamp=float(times[-1]) if n else 0.0, frame_id=frame_id, sequence=sequence
+    )
 
 
 def decode_imu_samples(msg: Message, source: str = "wire") -> list[ImuSample]:
@@ -502,8 +582,12 @@ def decode_imu_samples(msg: Message, source: str = "wire") -> list[ImuSample]:
 
 def encode_json(value: Any, *, stamp: float = 0.0, sequence: int = 0) -> bytearray:
     """A JSON document (query replies, status) inside the versioned header."""
-    return encode(Kind.JSON, {Role.TEXT: _text(json.dumps(value, allow_nan=False, default=_json_default))},
-                  stamp=stamp, sequence=sequence)
+    return encode(
+        Kind.JSON,
+        {Role.TEXT: _text(json.dumps(value, allow_nan=False, default=_json_default))},
+        stamp=stamp,
+        sequence=sequence,
+    )
 
 
 def decode_json(msg: Message, source: str = "wire") -> Any:
@@ -529,8 +613,15 @@ def finite_or_none(x: float) -> float | None:
 
 
 def command(
-    kind: Kind, *, velocity: Any = None, position: Any = None, speed: Any = None, text: str | None = None,
-    stamp: float = 0.0, sequence: int = 0, flags: int = 0,
+    kind: Kind,
+    *,
+    velocity: Any = None,
+    position: Any = None,
+    speed: Any = None,
+    text: str | None = None,
+    stamp: float = 0.0,
+    sequence: int = 0,
+    flags: int = 0,
 ) -> bytearray:
     """Encode a device command."""
     arrays: dict[Role, NDArray[Any]] = {}

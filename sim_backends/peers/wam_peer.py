@@ -16,9 +16,11 @@ Puck behaviour (what the driver relies on):
   N m) and each motor follows J w' = tau - b w; MODE IDLE: motors held still (gravity is not
   modelled).
 
-Safety module (node 10): MODE ACTIVE until the host's heartbeat (SET ``heartbeat_prop``) has been
-seen and then stops for ``heartbeat_timeout_s``; it then goes IDLE and sends SET MODE IDLE to the
-whole WAM group (from node 10, id 0x544), which idles every puck. ``press_activate()`` is the
+Safety module (node 10): while a puck drives its motor (MODE not IDLE), the host's heartbeat
+(SET ``heartbeat_prop``) must come at least every ``heartbeat_timeout_s`` (counted from the moment
+a puck starts driving); otherwise the module goes IDLE and sends SET MODE IDLE to the whole WAM group (from
+node 10, id 0x544), which idles every puck. A host that idles the pucks itself (a clean close) may
+stop its heartbeat. ``press_activate()`` is the
 pendant's Shift+Activate.
 """
 
@@ -155,6 +157,11 @@ class WamPeer:
 
     def advance_to(self, t: float) -> list[CanFrame]:
         out: list[CanFrame] = []
+        driving = any(m != wp.PuckMode.IDLE for m in self.mode.values())
+        if not driving:
+            self.last_heartbeat = None  # nothing to guard
+        elif self.last_heartbeat is None:
+            self.last_heartbeat = t  # a puck started driving: a heartbeat is due within the timeout
         if (
             self.safety_mode == wp.SafetyMode.ACTIVE
             and self.last_heartbeat is not None

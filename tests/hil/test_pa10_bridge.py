@@ -31,10 +31,14 @@ from hal.robot_models import pa10
 from hal.types import Frame, Twist
 from sim_backends.peers.kinematic_arm import KinematicArm
 from sim_backends.peers.pa10_server import PA10BridgeServer
+from tests.conformance import check_arm
 
 pytestmark = pytest.mark.hil
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+#: Server heartbeat timeout of the functional tests (a loaded machine stalls threads for tens of
+#: ms); the heartbeat-loss test uses the default 75 ms, the lossy-link test 150 ms.
+SLACK_S = 0.3
 Q0 = [0.0, 0.5, 0.0, 1.2, 0.0, 0.8, 0.0]
 #: Seed 003, equation (3): the camera-to-end-effector twist matrix T_EC, translations in mm.
 SEED_T_EC_MM = np.array(
@@ -125,7 +129,7 @@ def _true_flange(backend: ArmBackend) -> np.ndarray:
 def test_end_effector_velocity_over_udp_moves_the_simulated_arm() -> None:
     rig, sim_arm = _sim_pa10()
     backend = ArmBackend(sim_arm)
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     arm = _client(server)
     try:
         arm.connect()
@@ -162,7 +166,7 @@ def test_camera_frame_twist_with_the_seed_hand_eye_transform() -> None:
     expected[:3, 3:] /= 1000.0
     assert np.allclose(twist_matrix(e_T_c), expected)
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     arm = _client(server)
     arm.set_camera_mount(e_T_c)
     try:
@@ -186,7 +190,7 @@ def test_camera_frame_twist_with_the_seed_hand_eye_transform() -> None:
 
 def test_joint_velocity_over_udp() -> None:
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     try:
         with _client(server) as arm:
             qd = np.array([0.1, -0.05, 0.08, 0.1, -0.1, 0.05, 0.2])
@@ -209,7 +213,7 @@ def test_servo_converges_through_a_lossy_reordering_link() -> None:
     backend = ArmBackend(sim_arm)
     server_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=1)
     client_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=2)
-    server = PA10BridgeServer(backend, sock=server_sock).start()
+    server = PA10BridgeServer(backend, sock=server_sock, heartbeat_timeout_s=0.15).start()
     arm = _client(server, sock=client_sock)
     try:
         with arm:
@@ -282,7 +286,7 @@ def test_heartbeat_loss_stops_the_arm_within_100ms() -> None:
 
 def test_server_gone_is_a_typed_timeout_on_the_client() -> None:
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     arm = _client(server)
     try:
         arm.connect()
@@ -310,10 +314,10 @@ def test_connect_to_nothing_is_a_typed_timeout() -> None:
 
 def test_a_second_client_is_refused_while_the_first_is_live() -> None:
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     try:
         with _client(server):
-            other = _client(server)
+            other = _client(server, connect_timeout_s=0.3)  # retries while BUSY, then gives up
             with pytest.raises(DeviceFault, match="BUSY"):
                 other.connect()
             other.close()
@@ -364,6 +368,16 @@ def test_stale_duplicate_and_reordered_commands_are_dropped() -> None:
     assert server.counters["stale_commands"] == 3
     # sequence numbers wrap around (serial-number arithmetic)
     assert pp.seq_newer(3, pp.SEQ_MOD - 2) and not pp.seq_newer(pp.SEQ_MOD - 2, 3)
+
+
+def test_bye_ends_the_session_at_once() -> None:
+    server, karm, _ = _lockstep_server(session_timeout_s=1.0)
+    _open(server)
+    server.handle(pp.encode(pp.JointVelocity((0.1,) * 7), 3), CLIENT, 0.0)
+    server.handle(pp.encode(pp.Bye(), 4), CLIENT, 0.01)
+    assert server.session is None and np.allclose(karm._qd, 0.0)
+    other = ("127.0.0.1", 40001)
+    assert isinstance(_replies(server.handle(pp.encode(pp.Hello(session=3), 1), other, 0.02))[0], pp.Version)
 
 
 def test_heartbeat_and_command_timeouts_in_lockstep() -> None:
@@ -450,12 +464,12 @@ def test_vendor_adapter_protocol_is_what_the_server_needs() -> None:
 
 def test_arm_conformance() -> None:
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
-    server = PA10BridgeServer(backend).start()
+    server = PA10BridgeServer(backend, heartbeat_timeout_s=SLACK_S).start()
     try:
 
         def factory() -> PA10UdpArm:
             return _client(server)
 
-        check_arm(factory)
+        check_arm(factory, settle=0.2)  # the kinematic arm stops at once
     finally:
         server.stop()

@@ -28,10 +28,12 @@ from hal.rig import build_rig
 from sim_backends.peers.can_runner import CanPeerRunner
 from sim_backends.peers.joint_models import DeviceJoints, IntegratorJoints
 from sim_backends.peers.powercube_peer import PowerCubePeer
+from tests.conformance import check_pan_tilt
 
 pytestmark = pytest.mark.hil
 
 PW70_LIMITS = dict(
+    watchdog_timeout_s=0.3,
     min_pos=[-7 * math.pi / 3, -4 * math.pi / 6],
     max_pos=[7 * math.pi / 3, 4 * math.pi / 6],
     max_vel=[2 * math.pi, 4.1],
@@ -44,9 +46,9 @@ def _channel() -> str:
 
 
 def _params(channel: str, **kw: Any) -> PowerCubePanTilt.Params:
-    """Driver parameters for the functional tests: 100 ms of silence tolerated (a loaded machine);
+    """Driver parameters for the functional tests: 300 ms of silence tolerated (a loaded machine);
     the timing tests use the default 50 ms."""
-    kw.setdefault("reply_timeout_s", 0.1)
+    kw.setdefault("reply_timeout_s", 0.3)
     return PowerCubePanTilt.Params(interface="virtual", channel=channel, **kw)
 
 
@@ -79,12 +81,12 @@ def setup(request: pytest.FixtureRequest) -> Iterator[tuple[PowerCubePanTilt, Po
     rig = None
     if request.param == "integrator":
         joints: Any = IntegratorJoints([0.0, 0.0])
-        substep, timeout, module_watchdog = 0.001, 0.1, 0.1
+        substep, timeout = 0.001, 0.3
     else:  # the pybullet model costs more per step: coarser steps, more slack on a loaded machine
         rig, joints = _pybullet_joints()
-        substep, timeout, module_watchdog = 0.002, 0.2, 0.25
+        substep, timeout = 0.002, 0.3
     channel = _channel()
-    peer = PowerCubePeer([1, 2], joints, substep_s=substep, watchdog_timeout_s=module_watchdog, **PW70_LIMITS)
+    peer = PowerCubePeer([1, 2], joints, substep_s=substep, **PW70_LIMITS)
     runner = CanPeerRunner(peer, "virtual", channel).start()
     pt = PowerCubePanTilt("pantilt", _params(channel, reply_timeout_s=timeout))
     pt.connect()
@@ -125,21 +127,31 @@ def test_velocity_servo_reaches_commanded_angles(setup: Any) -> None:
 
 
 def test_constant_velocity_is_tracked(setup: Any) -> None:
-    pt, _, _ = setup
+    """Past the acceleration phase (8 rad/s^2: < 0.1 s) the rate is the command within 2 %: in the
+    driver's measurements (wall time), and in the model's own time (the pybullet model may run
+    slower than real time on a loaded machine)."""
+    pt, peer, _ = setup
     qd = np.array([0.6, -0.4])
-    t_end = time.monotonic() + 1.2
-    samples = []
-    while time.monotonic() < t_end:
+    joints = peer.joints
+    clock = getattr(joints, "clock", None)
+    t_start = time.monotonic()
+    samples, truth = [], []
+    while time.monotonic() < t_start + 1.2:
         pt.set_velocity(*qd)
         js = pt.joint_state()
         samples.append((js.timestamp, js.position.copy()))
+        if clock is not None and time.monotonic() > t_start + 0.3:
+            with joints._lock:
+                truth.append((clock.now(), joints.positions()))
         time.sleep(0.01)
     pt.stop()
-    # past the acceleration phase (8 rad/s^2: < 0.1 s), the rate is the command within 2 %
     ts = np.array([s[0] for s in samples])
     qs = np.array([s[1] for s in samples])
     late = ts > ts[0] + 0.3
-    rate = np.polyfit(ts[late], qs[late], 1)[0]
+    if clock is None:  # the peer's integrator runs in wall time: the driver's view is exact
+        rate = np.polyfit(ts[late], qs[late], 1)[0]
+    else:
+        rate = np.polyfit([t for t, _ in truth], np.array([q for _, q in truth]), 1)[0]
     assert np.allclose(rate, qd, rtol=0.02), rate
 
 
@@ -180,7 +192,7 @@ def test_move_to_is_clipped_to_the_joint_limits() -> None:
 
 def test_silent_modules_give_a_typed_timeout_within_100ms_and_commanding_stops() -> None:
     channel = _channel()
-    peer = PowerCubePeer([1, 2], **PW70_LIMITS)
+    peer = PowerCubePeer([1, 2], **{**PW70_LIMITS, "watchdog_timeout_s": 0.1})
     sniffer = open_bus("virtual", channel)
     host_frames: list[tuple[float, int, bytes]] = []
     stop = threading.Event()
@@ -357,7 +369,13 @@ def test_built_from_a_rig_by_backend_name() -> None:
                         "pt": {
                             "kind": "pan_tilt",
                             "backend": "powercube.pantilt",
-                            "params": {"interface": "virtual", "channel": channel, "pan_id": 5, "tilt_id": 6},
+                            "params": {
+                                "interface": "virtual",
+                                "channel": channel,
+                                "pan_id": 5,
+                                "reply_timeout_s": 0.3,
+                                "tilt_id": 6,
+                            },
                             "watchdog_timeout_s": 0.2,
                         }
                     },
@@ -381,14 +399,14 @@ def test_connect_without_modules_is_a_typed_timeout() -> None:
 
 
 def test_pan_tilt_conformance() -> None:
-    """The interface contract (the sim suite's check_pan_tilt when present, else equivalent checks)."""
+    """The interface contract shared with the simulated pan-tilts (tests/conformance.py), in wall time."""
     channel = _channel()
     with CanPeerRunner(PowerCubePeer([1, 2], **PW70_LIMITS), "virtual", channel):
 
         def factory() -> PowerCubePanTilt:
             return PowerCubePanTilt("pt", _params(channel))
 
-        check_pan_tilt(factory)
+        check_pan_tilt(factory, settle=0.2, reach_time=1.5)  # the modules stop within 50 ms
 
 
 @pytest.mark.skipif(not socketcan_available("vcan0"), reason="no SocketCAN vcan0 on this machine")

@@ -29,10 +29,14 @@ from sim_backends.peers.can_runner import CanPeerRunner
 from sim_backends.peers.joint_models import DeviceJoints, IntegratorJoints
 from sim_backends.peers.powercube_peer import PowerCubePeer
 from sim_backends.peers.wam_peer import WamPeer
+from tests.conformance import check_arm
 
 pytestmark = pytest.mark.hil
 
 Q0 = [0.0, -0.5, 0.2, 1.5]
+#: Safety-module heartbeat timeout of the functional tests (a loaded machine stalls threads for tens
+#: of ms); the heartbeat and silence tests use 100 ms.
+SAFETY_S = 0.3
 PW70 = dict(
     min_pos=[-7 * math.pi / 3, -4 * math.pi / 6],
     max_pos=[7 * math.pi / 3, 4 * math.pi / 6],
@@ -46,9 +50,9 @@ def _channel() -> str:
 
 
 def _params(channel: str, **kw: Any) -> WamPuckArm.Params:
-    """Driver parameters for the functional tests: 100 ms of silence tolerated (a loaded machine);
+    """Driver parameters for the functional tests: 300 ms of silence tolerated (a loaded machine);
     the timing test uses the default 50 ms."""
-    kw.setdefault("reply_timeout_s", 0.1)
+    kw.setdefault("reply_timeout_s", 0.3)
     return WamPuckArm.Params(interface="virtual", channel=channel, rate_hz=kw.pop("rate_hz", 250), **kw)
 
 
@@ -61,19 +65,28 @@ def _wait(pred: Any, timeout: float, period: float = 0.002) -> bool:
     return bool(pred())
 
 
-def _track(dev: Any, qd: np.ndarray, seconds: float, settle: float = 0.25) -> np.ndarray:
-    """Command ``qd`` for ``seconds``; the joint rate fitted to the positions measured after ``settle``."""
+def _track(dev: Any, qd: np.ndarray, seconds: float, settle: float = 0.25, truth: Any = None) -> np.ndarray:
+    """Command ``qd`` for ``seconds``; the joint rate fitted to the positions after ``settle``.
+
+    By default the driver's measured joint states (wall time); with ``truth`` (a callable returning
+    (time, q) of a simulated model in its own clock) the model's, so that a simulation slower than
+    real time on a loaded machine does not distort the rate.
+    """
     samples = []
     t_end = time.monotonic() + seconds
+    t_settle = time.monotonic() + settle
     while time.monotonic() < t_end:
         dev.set_joint_velocity(qd)
-        js = dev.joint_state()
-        samples.append((js.timestamp, js.position.copy()))
+        if truth is None:
+            js = dev.joint_state()
+            samples.append((js.timestamp, js.position.copy()))
+        elif time.monotonic() > t_settle:
+            samples.append(truth())
         time.sleep(0.01)
     dev.stop()
     ts = np.array([s[0] for s in samples])
     qs = np.array([s[1] for s in samples])
-    late = ts > ts[0] + settle
+    late = ts > ts[0] + settle if truth is None else np.ones(ts.shape, dtype=bool)
     return np.polyfit(ts[late], qs[late], 1)[0]
 
 
@@ -112,7 +125,7 @@ def test_packed_and_position_frames_round_trip() -> None:
 def test_connect_wakes_the_pucks_and_reads_cts(cts: int) -> None:
     channel = _channel()
     lsb = 4.0 * cts / 4096  # the packed velocity field must hold the fastest motor speed
-    peer = WamPeer(q0=Q0, cts=cts, awake=False, velocity_lsb=lsb)
+    peer = WamPeer(q0=Q0, cts=cts, awake=False, velocity_lsb=lsb, heartbeat_timeout_s=SAFETY_S)
     assert all(s == wp.Status.RESET for s in peer.status.values())
     with CanPeerRunner(peer, "virtual", channel):
         arm = WamPuckArm("wam", _params(channel, velocity_lsb_counts_s=lsb))
@@ -136,7 +149,7 @@ def test_joint_velocity_tracking_through_the_pucks(
     mode: str, rtol: float, seconds: float, settle: float
 ) -> None:
     channel = _channel()
-    peer = WamPeer(q0=Q0)
+    peer = WamPeer(q0=Q0, heartbeat_timeout_s=SAFETY_S)
     qd = np.array([0.2, -0.15, 0.25, 0.3])
     with (
         CanPeerRunner(peer, "virtual", channel),
@@ -154,7 +167,7 @@ def test_joint_velocity_tracking_through_the_pucks(
 
 def test_velocity_range_check_is_a_config_error() -> None:
     channel = _channel()
-    with CanPeerRunner(WamPeer(q0=Q0), "virtual", channel):
+    with CanPeerRunner(WamPeer(q0=Q0, heartbeat_timeout_s=SAFETY_S), "virtual", channel):
         arm = WamPuckArm("wam", _params(channel, velocity_lsb_counts_s=0.5))
         with pytest.raises(ConfigError, match="velocity_lsb_counts_s"):
             arm.connect()
@@ -163,7 +176,7 @@ def test_velocity_range_check_is_a_config_error() -> None:
 
 def test_silent_pucks_give_a_typed_timeout_within_100ms_and_the_safety_module_idles() -> None:
     channel = _channel()
-    peer = WamPeer(q0=Q0)
+    peer = WamPeer(q0=Q0, heartbeat_timeout_s=0.1)
     runner = CanPeerRunner(peer, "virtual", channel).start()
     arm = WamPuckArm("wam", _params(channel, rate_hz=500, reply_timeout_s=0.05))
     try:
@@ -219,7 +232,7 @@ def test_heartbeat_loss_idles_the_wam_and_is_a_typed_fault() -> None:
 
 def test_garbage_frames_are_counted_and_dropped() -> None:
     channel = _channel()
-    peer = WamPeer(q0=Q0)
+    peer = WamPeer(q0=Q0, heartbeat_timeout_s=SAFETY_S)
     rng = np.random.default_rng(5)
     with CanPeerRunner(peer, "virtual", channel), WamPuckArm("wam", _params(channel)) as arm:
         for _ in range(200):
@@ -236,20 +249,21 @@ def _composite_setup(channel: str, joints_wam: Any = None, joints_pt: Any = None
         joints_wam,
         q0=None if joints_wam is not None else Q0,
         substep_s=0.002 if joints_wam is not None else 0.0005,
+        heartbeat_timeout_s=SAFETY_S,
     )
     slow = joints_pt is not None  # the pybullet model: coarser steps, more slack on a loaded machine
     pt_peer = PowerCubePeer(
         [12, 13],
         joints_pt,
         substep_s=0.002 if slow else 0.001,
-        watchdog_timeout_s=0.25 if slow else 0.1,
+        watchdog_timeout_s=0.3,
         **PW70,
     )
     runners = [
         CanPeerRunner(wam_peer, "virtual", channel).start(),
         CanPeerRunner(pt_peer, "virtual", channel).start(),
     ]
-    timeout = 0.2 if joints_wam is not None else 0.1
+    timeout = 0.3
     params = WamPanTiltArm.Params(
         wam={"interface": "virtual", "channel": channel, "rate_hz": 250, "reply_timeout_s": timeout},
         pantilt={
@@ -328,8 +342,13 @@ def test_composite_moves_the_pybullet_wam() -> None:
         with WamPanTiltArm("arm", params) as arm:
             q_start = np.array(sim_arm.joint_state().position)
             qd = np.array([0.2, 0.1, -0.15, 0.2, 0.4, 0.3])
-            rate = _track(arm, qd, 1.0)
-            assert np.allclose(rate, qd, rtol=0.05, atol=0.01), rate
+
+            def truth() -> tuple[float, np.ndarray]:
+                with joints_wam._lock:  # a consistent (sim time, pybullet joints) pair
+                    return rig.clock.now(), np.array(sim_arm.joint_state().position)
+
+            rate = _track(arm, qd, 1.2, settle=0.3, truth=truth)
+            assert np.allclose(rate, qd, rtol=0.03, atol=0.005), rate
             time.sleep(0.1)
             q_sim = np.array(sim_arm.joint_state().position)
             assert np.allclose(arm.joint_state().position, q_sim, atol=3e-3)
@@ -342,7 +361,7 @@ def test_composite_moves_the_pybullet_wam() -> None:
 
 def test_built_from_a_rig_by_backend_name() -> None:
     channel = _channel()
-    with CanPeerRunner(WamPeer(q0=Q0), "virtual", channel):
+    with CanPeerRunner(WamPeer(q0=Q0, heartbeat_timeout_s=SAFETY_S), "virtual", channel):
         rig = build_rig(
             parse_rig(
                 {
@@ -352,7 +371,12 @@ def test_built_from_a_rig_by_backend_name() -> None:
                         "arm": {
                             "kind": "arm",
                             "backend": "wam.can",
-                            "params": {"interface": "virtual", "channel": channel, "rate_hz": 250},
+                            "params": {
+                                "interface": "virtual",
+                                "channel": channel,
+                                "rate_hz": 250,
+                                "reply_timeout_s": 0.3,
+                            },
                         }
                     },
                 }
@@ -372,12 +396,12 @@ def test_connect_without_pucks_is_a_typed_timeout() -> None:
 
 def test_arm_conformance() -> None:
     channel = _channel()
-    with CanPeerRunner(WamPeer(q0=Q0), "virtual", channel):
+    with CanPeerRunner(WamPeer(q0=Q0, heartbeat_timeout_s=SAFETY_S), "virtual", channel):
 
         def factory() -> WamPuckArm:
             return WamPuckArm("wam", _params(channel))
 
-        check_arm(factory)
+        check_arm(factory, settle=0.2)  # velocity mode stops at once
 
 
 def test_composite_conformance() -> None:
@@ -388,7 +412,7 @@ def test_composite_conformance() -> None:
         def factory() -> WamPanTiltArm:
             return WamPanTiltArm("arm", params)
 
-        check_arm(factory)
+        check_arm(factory, settle=0.2)  # velocity mode stops at once
     finally:
         for r in runners:
             r.stop()

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from hal.config import TransportConfig, load_rig
-from hal.errors import DeviceTimeout
+from hal.errors import DeviceTimeout, EStopActive
 from hal.interfaces import Arm, DepthCamera
 from hal.rig import Rig, build_rig
 from hal.transport import wire
@@ -101,6 +101,16 @@ def test_remote_camera_and_arm_behave_like_local_devices(served: dict[str, Any])
         assert depth == pytest.approx(1.0 + 0.5 * moved, abs=0.01)
         health = arm.remote_health()
         assert health["state"] == "active" and health["counters"].get("bad_commands", 0) == 0
+        # an e-stop latches on the served device too, until reset
+        arm.estop("hil test")
+        assert zf.wait_for(lambda: arm.remote_health()["estop"] == "hil test", 1.0)
+        with pytest.raises(EStopActive):
+            arm.set_joint_velocity([0.1, 0, 0, 0, 0, 0])
+        arm.reset_estop()
+        assert zf.wait_for(lambda: arm.remote_health()["estop"] is None, 1.0)
+        arm.set_joint_velocity([0.1, 0, 0, 0, 0, 0])
+        assert zf.wait_for(lambda: arm.joint_state().velocity[0] > 0.05, 1.0)
+        arm.stop()
     finally:
         rig.close()
 
@@ -135,8 +145,15 @@ def test_malformed_payloads_are_rejected_counted_and_logged(served: dict[str, An
         for payload in (wrong_dof, nan):  # well-formed, refused by the interface (held still)
             session.put(vel_key, payload)
         # a lifecycle query that does not name the key exactly is refused too
-        replies = list(session.get(f"{NS}/arm/cmd/*", payload=bytes(wire.encode(Kind.LIFECYCLE, {
-            wire.Role.TEXT: np.frombuffer(b"deactivate", np.uint8)})), timeout=1.0))
+        replies = list(
+            session.get(
+                f"{NS}/arm/cmd/*",
+                payload=bytes(
+                    wire.encode(Kind.LIFECYCLE, {wire.Role.TEXT: np.frombuffer(b"deactivate", np.uint8)})
+                ),
+                timeout=1.0,
+            )
+        )
         assert replies and all(r.err is not None for r in replies)
 
         def counted() -> bool:
@@ -152,8 +169,14 @@ def test_malformed_payloads_are_rejected_counted_and_logged(served: dict[str, An
         time.sleep(0.3)  # a few more states
         assert len(seen) > 10 and all(np.all(v == 0.0) for _, v in seen), "the arm moved"
         log = Path(served["log"]).read_text()
-        for text in ("bad commands rejected", "unknown header version 9", "oversize payload",
-                     "truncated payload", f"expected {NS}/arm/cmd/joint_velocity", "contains NaN"):
+        for text in (
+            "bad commands rejected",
+            "unknown header version 9",
+            "oversize payload",
+            "truncated payload",
+            f"expected {NS}/arm/cmd/joint_velocity",
+            "contains NaN",
+        ):
             assert text in log, f"not logged: {text}"
         sub.undeclare()
         # the device still takes good commands afterwards
@@ -170,8 +193,15 @@ def test_a_proxy_times_out_cleanly_when_no_device_is_served(tmp_path: Path) -> N
     cfg = load_rig(path)
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match="no device at hil_nobody/arm"):
-        build_rig(cfg.model_copy(update={"devices": {
-            "arm": cfg.devices["arm"].model_copy(update={"params": {"connect_timeout_s": 0.3}})}}))
+        build_rig(
+            cfg.model_copy(
+                update={
+                    "devices": {
+                        "arm": cfg.devices["arm"].model_copy(update={"params": {"connect_timeout_s": 0.3}})
+                    }
+                }
+            )
+        )
     assert time.monotonic() - t0 < 3.0
 
 
@@ -185,3 +215,16 @@ def test_frames_flow_with_no_loss_in_the_quick_transport_benchmark() -> None:
     assert 0.0 < float(result["median_latency_ms"]) < 20.0  # loose: a loaded 2-core CI machine
     assert float(result["max_fps"]) > 30.0
 
+
+def test_the_example_split_rigs_agree() -> None:
+    root = Path(__file__).resolve().parents[2] / "configs"
+    served = load_rig(root / "viper650_kinect_dense_served.yaml")
+    remote = load_rig(root / "viper650_kinect_dense_remote.yaml")
+    assert served.transport.namespace == remote.transport.namespace
+    port = served.transport.listen[0].rsplit(":", 1)[-1]
+    assert any(ep.endswith(f":{port}") for ep in remote.transport.connect)
+    assert set(served.devices) == set(remote.devices)
+    for name, dev in remote.devices.items():
+        assert dev.backend == f"zenoh.{dev.kind}" and served.devices[name].kind == dev.kind
+    # the hand-eye transform the arm proxy learns from the mount is the served one
+    assert remote.devices["camera"].mount == served.devices["camera"].mount

@@ -43,12 +43,21 @@ def _start(tmp: Path, ns: str, procs: list[Any], *, target: float) -> dict[str, 
     served = zf.served_config(tmp / "served.yaml", ns, dev_port)
     remote = zf.remote_config(tmp / "controller.yaml", ns, dev_port, listen_port=ctl_port)
     procs.append(zf.spawn("serve", str(served), log_path=tmp / "server.log"))
-    procs.append(zf.spawn("control", str(remote), "--autostart", "--target", str(target),
-                          log_path=tmp / "controller.log"))
+    procs.append(
+        zf.spawn(
+            "control", str(remote), "--autostart", "--target", str(target), log_path=tmp / "controller.log"
+        )
+    )
     session = open_session(TransportConfig(connect=[zf.endpoint(dev_port), zf.endpoint(ctl_port)]))
     client = ControllerClient(session, ns, "servo")
-    return {"dev_port": dev_port, "ctl_port": ctl_port, "served": served, "session": session,
-            "client": client, "statuses": Statuses(client)}
+    return {
+        "dev_port": dev_port,
+        "ctl_port": ctl_port,
+        "served": served,
+        "session": session,
+        "client": client,
+        "statuses": Statuses(client),
+    }
 
 
 def test_killing_the_controller_stops_the_arm_within_the_watchdog_timeout(tmp_path: Path) -> None:
@@ -64,8 +73,9 @@ def test_killing_the_controller_stops_the_arm_within_the_watchdog_timeout(tmp_pa
                 states.append((time.monotonic(), js.velocity.copy()))
 
             sub = session.declare_subscriber(DeviceKeys(ns, "arm").state("joint_state"), on_state)
-            assert zf.wait_for(lambda: bool(states) and abs(states[-1][1][0]) > 0.25, 20.0), \
+            assert zf.wait_for(lambda: bool(states) and abs(states[-1][1][0]) > 0.25, 20.0), (
                 f"the controller never moved the arm: {env['statuses'].last()}"
+            )
             assert env["statuses"].last().get("state") == "running"
             time.sleep(0.3)
             t_kill = time.monotonic()

@@ -53,13 +53,21 @@ def _serve(tmp: Path, ns: str, procs: list[Any], *, zenoh_rules: bool) -> tuple[
     return port, log
 
 
-def _controller_arm(tmp: Path, ns: str, port: int, user: str = "controller", password: str | None = None,
-                    timeout_s: float = 10.0, listen_port: int | None = None) -> tuple[Any, RemoteArm]:
+def _controller_arm(
+    tmp: Path,
+    ns: str,
+    port: int,
+    user: str = "controller",
+    password: str | None = None,
+    timeout_s: float = 10.0,
+    listen_port: int | None = None,
+) -> tuple[Any, RemoteArm]:
     auth = _auth(user, password)
     if listen_port is not None:  # peers that connect to this one must authenticate too
         auth["dictionary_file"] = str(_users(tmp))
-    path = zf.remote_config(tmp / f"{user}_{ns}.yaml", ns, port, transport={"auth": auth},
-                            listen_port=listen_port)
+    path = zf.remote_config(
+        tmp / f"{user}_{ns}.yaml", ns, port, transport={"auth": auth}, listen_port=listen_port
+    )
     cfg = load_rig(path)
     devices = {"arm": cfg.devices["arm"].model_copy(update={"params": {"connect_timeout_s": timeout_s}})}
     rig = build_rig(cfg.model_copy(update={"devices": devices}), source=str(path))
@@ -89,7 +97,8 @@ def _intrude(session: zenoh.Session, ns: str) -> int:
     session.put(key, bytes(signed))  # signed, but by a user that may not command
     lifecycle = Signer("intruder", PASSWORDS["intruder"]).sign(
         wire.encode(Kind.LIFECYCLE, {Role.TEXT: np.frombuffer(b"deactivate", np.uint8)}, sequence=2),
-        keys.lifecycle)
+        keys.lifecycle,
+    )
     list(session.get(keys.lifecycle, payload=bytes(lifecycle), timeout=1.0))
     return 3
 
@@ -178,11 +187,124 @@ def test_commands_reaching_the_device_are_checked_counted_and_logged(tmp_path: P
             assert _still(seen), "a refused command moved the arm"
             assert _health(intruder, ns)["state"] == "active"
             text = log.read_text()
-            for reason in ("unauthorized commands rejected", "unsigned command", "'intruder' may not command",
-                           "replayed command from 'controller'"):
+            for reason in (
+                "unauthorized commands rejected",
+                "unsigned command",
+                "'intruder' may not command",
+                "replayed command from 'controller'",
+            ):
                 assert reason in text, f"not logged: {reason}"
             snoop.undeclare()
             sub.undeclare()
         finally:
             intruder.close()
             rig.close()
+
+
+def _certificates(d: Path) -> dict[str, str]:
+    """A throw-away CA and a certificate for localhost / 127.0.0.1 (openssl)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=30)
+
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "2",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-subj",
+        "/CN=depthservo-test-ca",
+    )
+    run(
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "node.key",
+        "-out",
+        "node.csr",
+        "-subj",
+        "/CN=localhost",
+    )
+    (d / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "node.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-out",
+        "node.pem",
+        "-extfile",
+        "san.ext",
+    )
+    return {"ca": str(d / "ca.pem"), "cert": str(d / "node.pem"), "key": str(d / "node.key")}
+
+
+def test_tls_and_mutual_tls_links_from_the_rig_transport(tmp_path: Path) -> None:
+    c = _certificates(tmp_path)
+    identity = {
+        "root_ca_certificate": c["ca"],
+        "listen_certificate": c["cert"],
+        "listen_private_key": c["key"],
+        "connect_certificate": c["cert"],
+        "connect_private_key": c["key"],
+    }
+    server_only = {
+        "root_ca_certificate": c["ca"],
+        "listen_certificate": c["cert"],
+        "listen_private_key": c["key"],
+    }
+    sessions: list[zenoh.Session] = []
+    try:
+        # server-authenticated TLS: the client checks the device against the CA
+        port = zf.free_port()
+        dev = open_session(TransportConfig(listen=[f"tls/localhost:{port}"], tls=server_only))
+        sessions.append(dev)
+        got: list[bytes] = []
+        dev.declare_subscriber("hil_tls/x", lambda s: got.append(s.payload.to_bytes()))
+        cli = open_session(
+            TransportConfig(connect=[f"tls/localhost:{port}"], tls={"root_ca_certificate": c["ca"]})
+        )
+        sessions.append(cli)
+        assert zf.wait_for(lambda: bool(cli.info.peers_zid()), 5.0)
+        assert all(str(link.dst).startswith("tls/") for link in cli.info.links())
+        cli.put("hil_tls/x", b"over tls")
+        assert zf.wait_for(lambda: got == [b"over tls"], 2.0)
+        # mutual TLS: a client without a certificate of the CA gets no link
+        port2 = zf.free_port()
+        sessions.append(open_session(TransportConfig(listen=[f"tls/localhost:{port2}"], tls=identity)))
+        good = open_session(
+            TransportConfig(
+                listen=[f"tls/localhost:{zf.free_port()}"], connect=[f"tls/localhost:{port2}"], tls=identity
+            )
+        )
+        bare = open_session(
+            TransportConfig(connect=[f"tls/localhost:{port2}"], tls={"root_ca_certificate": c["ca"]})
+        )
+        sessions += [good, bare]
+        assert zf.wait_for(lambda: bool(good.info.peers_zid()), 5.0)
+        time.sleep(0.3)
+        assert bare.info.peers_zid() == []
+    finally:
+        for s in sessions:
+            s.close()

@@ -32,7 +32,9 @@ W, H = 160, 120
 
 
 def _errors(goal_T_cam: np.ndarray) -> tuple[float, float]:
-    return float(np.linalg.norm(goal_T_cam[:3, 3])), math.degrees(float(np.linalg.norm(so3_log(goal_T_cam[:3, :3]))))
+    return float(np.linalg.norm(goal_T_cam[:3, 3])), math.degrees(
+        float(np.linalg.norm(so3_log(goal_T_cam[:3, :3])))
+    )
 
 
 def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> None:
@@ -47,12 +49,23 @@ def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> N
     remote_path.write_text(yaml.safe_dump(remote))
     ref_path = tmp_path / "reference.npz"
     with zf.children() as procs:
-        procs.append(zf.spawn("seed000-serve", str(served_path), "--reference-out", str(ref_path),
-                              log_path=tmp_path / "server.log"))
+        procs.append(
+            zf.spawn(
+                "seed000-serve",
+                str(served_path),
+                "--reference-out",
+                str(ref_path),
+                log_path=tmp_path / "server.log",
+            )
+        )
         procs.append(zf.spawn("seed000-control", str(remote_path), log_path=tmp_path / "controller.log"))
         # meanwhile, the same experiment in-process (lockstep simulated time)
-        local = run_experiment(parse_rig({**served, "transport": {"type": "local"}}), "<in-process>",
-                               tmp_path / "in_process", progress=False)
+        local = run_experiment(
+            parse_rig({**served, "transport": {"type": "local"}}),
+            "<in-process>",
+            tmp_path / "in_process",
+            progress=False,
+        )
         assert local["converged"], local
         session = open_session(TransportConfig(connect=[zf.endpoint(port), zf.endpoint(ctl_port)]))
         try:
@@ -62,15 +75,22 @@ def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> N
             client = ControllerClient(session, ns, "dense", timeout_s=5.0)
             statuses: list[dict[str, Any]] = []
             client.subscribe_status(statuses.append)
-            assert zf.wait_for(lambda: _ready(client), 30.0, 0.1), (tmp_path / "controller.log").read_text()[-2000:]
+            assert zf.wait_for(lambda: _ready(client), 30.0, 0.1), (tmp_path / "controller.log").read_text()[
+                -2000:
+            ]
             info = _query(session, f"{ns}/camera/intrinsics")
-            intr = CameraIntrinsics(info["fx"], info["fy"], info["cx"], info["cy"], info["width"], info["height"])
-            reference = DepthFrame(ref["depth"], intr, float(ref["timestamp"]), "reference", int(ref["sequence"]))
+            intr = CameraIntrinsics(
+                info["fx"], info["fy"], info["cx"], info["cy"], info["width"], info["height"]
+            )
+            reference = DepthFrame(
+                ref["depth"], intr, float(ref["timestamp"]), "reference", int(ref["sequence"])
+            )
             assert client.retarget(reference)["ok"]
             t0 = time.monotonic()
             assert client.start()["state"] == "running"
-            assert zf.wait_for(lambda: bool(statuses) and statuses[-1]["state"] in ("finished", "failed"),
-                               60.0, 0.1), statuses[-1:] or "no status"
+            assert zf.wait_for(
+                lambda: bool(statuses) and statuses[-1]["state"] in ("finished", "failed"), 60.0, 0.1
+            ), statuses[-1:] or "no status"
             wall = time.monotonic() - t0
             final = statuses[-1]
             assert final["state"] == "finished", final
@@ -78,8 +98,10 @@ def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> N
         finally:
             session.close()
     t_local, r_local = local["final_translation_error_m"], local["final_rotation_error_deg"]
-    print(f"\nin-process: {t_local * 1e3:.2f} mm {r_local:.3f} deg after {local['iterations']} iterations; "
-          f"over Zenoh: {t_err * 1e3:.2f} mm {r_err:.3f} deg after {final['steps']} steps, {wall:.1f} s")
+    print(
+        f"\nin-process: {t_local * 1e3:.2f} mm {r_local:.3f} deg after {local['iterations']} iterations; "
+        f"over Zenoh: {t_err * 1e3:.2f} mm {r_err:.3f} deg after {final['steps']} steps, {wall:.1f} s"
+    )
     # the same accuracy as in-process: within 2 mm and 0.2 deg (plus 2 %) of its final errors
     assert abs(t_err - t_local) <= 2e-3 + 0.02 * t_local
     assert abs(r_err - r_local) <= 0.2 + 0.02 * r_local

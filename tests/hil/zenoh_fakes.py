@@ -169,24 +169,40 @@ def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def served_config(path: Path, namespace: str, port: int, *, transport: dict[str, Any] | None = None,
-                  watchdog_s: float = 0.1) -> Path:
+def served_config(
+    path: Path, namespace: str, port: int, *, transport: dict[str, Any] | None = None, watchdog_s: float = 0.1
+) -> Path:
     cfg = {
         "name": "fake_rig",
         "clock": {"type": "sim"},
         "devices": {
             "arm": {"kind": "arm", "backend": "test.fake_arm", "watchdog_timeout_s": watchdog_s},
-            "camera": {"kind": "depth_camera", "backend": "test.fake_camera", "params": {"arm": "arm"},
-                       "mount": {"parent": "arm"}},
+            "camera": {
+                "kind": "depth_camera",
+                "backend": "test.fake_camera",
+                "params": {"arm": "arm"},
+                "mount": {"parent": "arm"},
+            },
         },
-        "transport": {"type": "zenoh", "namespace": namespace, "listen": [endpoint(port)], **(transport or {})},
+        "transport": {
+            "type": "zenoh",
+            "namespace": namespace,
+            "listen": [endpoint(port)],
+            **(transport or {}),
+        },
     }
     path.write_text(yaml.safe_dump(cfg))
     return path
 
 
-def remote_config(path: Path, namespace: str, port: int, *, transport: dict[str, Any] | None = None,
-                  listen_port: int | None = None) -> Path:
+def remote_config(
+    path: Path,
+    namespace: str,
+    port: int,
+    *,
+    transport: dict[str, Any] | None = None,
+    listen_port: int | None = None,
+) -> Path:
     tr: dict[str, Any] = {"type": "zenoh", "namespace": namespace, "connect": [endpoint(port)]}
     if listen_port is not None:
         tr["listen"] = [endpoint(listen_port)]
@@ -208,8 +224,28 @@ def spawn(*args: str, log_path: Path) -> subprocess.Popen[bytes]:
     """A child ``python -m tests.hil.zenoh_fakes ...`` with its output in ``log_path``."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     out = open(log_path, "wb")  # noqa: SIM115 - closed with the process by kill()
-    proc = subprocess.Popen([sys.executable, "-m", "tests.hil.zenoh_fakes", *args], cwd=REPO, stdout=out,
-                            stderr=subprocess.STDOUT, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.hil.zenoh_fakes", *args],
+        cwd=REPO,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+    proc._log_file = out  # type: ignore[attr-defined]
+    return proc
+
+
+def spawn_cli(*args: str, log_path: Path) -> subprocess.Popen[bytes]:
+    """A child ``python -m tools.cli -v ...`` (the real command line, no test backends)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    out = open(log_path, "wb")  # noqa: SIM115 - closed with the process by kill()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "-v", *args],
+        cwd=REPO,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     proc._log_file = out  # type: ignore[attr-defined]
     return proc
 
@@ -282,8 +318,16 @@ def control_main(argv: list[str]) -> int:
 
     # the proxies' shared session also carries the service
     session = next(v for k, v in rig.context.resources.items() if k.startswith("zenoh.session"))
-    svc = ControllerService(session, config.transport.namespace, a.name, step, reference=a.target,
-                            on_stop=arm.stop, autostart=a.autostart, verifier=verifier_for(config.transport))
+    svc = ControllerService(
+        session,
+        config.transport.namespace,
+        a.name,
+        step,
+        reference=a.target,
+        on_stop=arm.stop,
+        autostart=a.autostart,
+        verifier=verifier_for(config.transport),
+    )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(json.dumps({"controller": a.name, "ready": True}), flush=True)
@@ -296,8 +340,15 @@ def control_main(argv: list[str]) -> int:
 
 
 # -- seed 000 over Zenoh: the simulated Viper + Kinect served, the dense law in another process -------
-def seed000_rigs(port: int, namespace: str, width: int, height: int, watchdog_s: float = 0.3,
-                 seed: int = 0, noise: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+def seed000_rigs(
+    port: int,
+    namespace: str,
+    width: int,
+    height: int,
+    watchdog_s: float = 0.3,
+    seed: int = 0,
+    noise: bool = True,
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """(served rig, controller rig) of the seed-000 demo split over Zenoh (as dicts)."""
     from tools.apps.dense_depth import DEMO_RIG
 
@@ -312,8 +363,11 @@ def seed000_rigs(port: int, namespace: str, width: int, height: int, watchdog_s:
     remote.pop("simulation")
     remote["clock"] = {"type": "wall"}
     remote["devices"]["arm"] = {"kind": "arm", "backend": "zenoh.arm"}
-    remote["devices"]["camera"] = {"kind": "depth_camera", "backend": "zenoh.depth_camera",
-                                   "mount": served["devices"]["camera"]["mount"]}
+    remote["devices"]["camera"] = {
+        "kind": "depth_camera",
+        "backend": "zenoh.depth_camera",
+        "mount": served["devices"]["camera"]["mount"],
+    }
     remote["transport"] = {"type": "zenoh", "namespace": namespace, "connect": [endpoint(port)]}
     return served, remote
 
@@ -355,7 +409,9 @@ def seed000_serve_main(argv: list[str]) -> int:
     def on_tick() -> None:
         while (q := truth.try_recv()) is not None:
             with q:
-                q.reply(f"{ns}/truth/goal_T_camera", bytes(wire.encode_json(experiment.goal_T_camera().tolist())))
+                q.reply(
+                    f"{ns}/truth/goal_T_camera", bytes(wire.encode_json(experiment.goal_T_camera().tolist()))
+                )
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -404,14 +460,19 @@ def seed000_control_main(argv: list[str]) -> int:
             arm.set_twist(out.twist)  # type: ignore[arg-type]
         else:
             arm.stop()
-        slow = (np.linalg.norm(v[:3]) < params.converged_linear_m_s
-                and np.linalg.norm(v[3:]) < params.converged_angular_rad_s)
+        slow = (
+            np.linalg.norm(v[:3]) < params.converged_linear_m_s
+            and np.linalg.norm(v[3:]) < params.converged_angular_rad_s
+        )
         # the demo's stop rule (controllers/runner.py CameraArmServo)
         ok = out.status in (StepStatus.OK, StepStatus.CONVERGED)
         settled = settled + 1 if ok and (slow or out.status == StepStatus.CONVERGED) else 0
-        return StepReport(out.status.value, float(out.error_norm),
-                          {"v": float(np.linalg.norm(v[:3])), "w": float(np.linalg.norm(v[3:]))},
-                          done=settled >= params.settle_steps)
+        return StepReport(
+            out.status.value,
+            float(out.error_norm),
+            {"v": float(np.linalg.norm(v[:3])), "w": float(np.linalg.norm(v[3:]))},
+            done=settled >= params.settle_steps,
+        )
 
     session = next(v for k, v in rig.context.resources.items() if k.startswith("zenoh.session"))
     svc = ControllerService(session, config.transport.namespace, "dense", step, on_stop=arm.stop)

@@ -95,7 +95,8 @@ def test_tracks_a_sphere_moving_at_0_2_m_s() -> None:
     assert result.max_tracking_error_rad is not None and result.max_tracking_error_rad < 0.06
     truth = [max(abs(s.true_delta_pan), abs(s.true_delta_tilt)) for s in result.steps if s.t > 0.5]
     assert max(truth) < 0.06
-    assert result.steps[-1].pan - result.steps[0].pan > 0.3  # it followed the sphere to the left
+    pans = [s.pan for s in result.steps]
+    assert pans[-1] - min(pans) > 0.3  # it followed the sphere 0.6 m to the left
 
 
 def test_scene_without_sphere_gives_no_detection_and_no_motion() -> None:
@@ -110,11 +111,13 @@ def test_scene_without_sphere_gives_no_detection_and_no_motion() -> None:
 
 
 def test_half_hidden_sphere_is_found() -> None:
+    """A panel hides the left half of the sphere (0.8 m away: 9.7 px of radius, the ToF's noisy rim
+    leaves about 8 px of the visible half; at 1.2 m only ~5 px remain and the half is lost)."""
     from sim_backends.scenes import Box
 
-    config = rig_config(RIG_SIM, {"distance": 0.8})
+    config = rig_config(RIG_SIM, {"distance": 0.8, "tilt_offset_deg": -5.0})
     with build_rig(config) as rig:
-        rig["pan_tilt"].teleport([math.radians(-19.0), math.radians(-19.5)])
+        rig["pan_tilt"].teleport([math.radians(-19.0), math.radians(-5.0)])
         u, v = true_pixel(rig)
         cam_T = rig["camera"].true_pose().matrix
         p_w = rig.resource("sim.world").scene.objects["sphere"].position
@@ -126,11 +129,13 @@ def test_half_hidden_sphere_is_found() -> None:
         rig.resource("sim.world").scene.add_object("panel", Box((0.15, 0.3, 0.005)), panel, "wood")
         detector = SphereDetector()
         frames = [rig["camera"].capture(sequence=i) for i in range(8)]
-        depth_at_left = frames[0].depth[round(v), round(u) - 3]
-    assert 0.0 < depth_at_left < 0.5  # the left half of the sphere is behind the panel
+    left = frames[0].depth[round(v) - 4:round(v) + 5, round(u) - 6:round(u) - 1]
+    assert np.all(left < 0.5)  # the left half of the sphere is behind the panel (0.4 m)
     found = [detector.detect(f) for f in frames]
-    good = [d for d in found if d is not None and math.hypot(d.u - u, d.v - v) < 1.5]
-    assert len(good) >= 6
+    assert all(d is not None for d in found)
+    errors = sorted(math.hypot(d.u - u, d.v - v) for d in found if d is not None)
+    assert errors[-3] < 1.5 and errors[-1] < 3.0  # most within 1.5 px (0.01 rad)
+    assert all(d.method == "circle" for d in found if d is not None)  # the arc, not the ellipse
 
 
 def test_wrapped_distances_give_no_false_sphere() -> None:
@@ -141,9 +146,9 @@ def test_wrapped_distances_give_no_false_sphere() -> None:
         frames = [rig["camera"].capture(sequence=i) for i in range(6)]
         u, v = true_pixel(rig)
         rig.resource("sim.world").scene.remove_object("sphere")
-        rig["pan_tilt"].teleport([0.0, 0.1])  # looking at the wall, up from the floor
+        rig["pan_tilt"].teleport([0.0, 0.0])  # the wall fills rows 30-87 (3 m high, 8 m away)
         empty = [rig["camera"].capture(sequence=10 + i) for i in range(6)]
-    wrapped = empty[0].depth[10:40]
+    wrapped = empty[0].depth[40:80]
     assert np.mean((wrapped > 0) & (wrapped < 1.5)) > 0.5  # really wrapped to a short distance
     detector = SphereDetector()
     assert all(detector.detect(f) is None for f in empty)
@@ -154,7 +159,7 @@ def test_wrapped_distances_give_no_false_sphere() -> None:
 @pytest.mark.skipif("powercube.pantilt" not in backends, reason="the PowerCube CAN driver is missing")
 def test_regulates_through_the_powercube_can_driver() -> None:
     """The same law through CAN frames (driver I/O at 100 Hz, simulated modules, wall time)."""
-    config = rig_config(RIG_CAN)
+    config = rig_config(RIG_CAN, duration_s=3.0)
     rig = build_rig(config)
     params = PbvsTrackingApp.Params.model_validate(config.controller.params)
     try:

@@ -213,3 +213,13 @@ def test_wrong_desired_depth_still_converges(scenario) -> None:
     """A 30 % error of the fixed depth (a poor calibration) slows but does not break the task."""
     out, _, _, _ = servo_projected(scenario, DepthChoice.DESIRED, depth_scale=1.3, steps=900)
     assert out.status == StepStatus.CONVERGED
+
+
+def test_default_layout_is_the_documented_one(scenario) -> None:
+    """The mark centres the sim scene must hold (controllers/ibvs_scenario.py docstring, rig files)."""
+    documented = [(0.5105, 0.0874), (0.5008, -0.0988), (0.3000, 0.0988), (0.2887, -0.0874)]
+    np.testing.assert_allclose(scenario.world_P_marks[:, :2], documented, atol=1e-4)
+    np.testing.assert_allclose(scenario.world_P_marks[:, 2], 0.022)
+    np.testing.assert_allclose(scenario.world_P_marks.mean(axis=0), [0.4, 0.0, 0.022], atol=1e-9)
+    # the goal camera looks straight down from 0.85 m
+    np.testing.assert_allclose(scenario.world_T_goal_camera[:3, 2], [0.0, 0.0, -1.0], atol=1e-12)

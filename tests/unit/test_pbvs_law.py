@@ -191,6 +191,25 @@ def test_jacobian_form_on_a_redundant_mount():
     assert max(abs(e) for e in angular_errors(final)) < 0.02
 
 
+def test_latency_compensation_moves_the_measurement_to_the_current_camera():
+    """A frame taken at q_f, the unit now at q: the law acts on the sphere as seen from q."""
+    chain = pan_tilt_unit()
+    sphere_base = (chain.forward(np.zeros(2)) @ np.array([0.2, 0.15, 1.1, 1.0]))[:3]
+    q_f, q = np.array([0.05, -0.02]), np.array([0.12, 0.04])
+    seen_then = _sphere_in_camera(chain, q_f, sphere_base)
+    seen_now = _sphere_in_camera(chain, q, sphere_base)
+    for law, kw in ((PanTiltPbvsLaw(), {}), (JacobianPbvsLaw(chain), {})):
+        np.testing.assert_allclose(law.compensate(seen_then, q_f, q), seen_now, atol=1e-12)
+        late = law.step(detection(seen_then), joint_position=q, frame_joint_position=q_f, **kw)
+        direct = law.step(detection(seen_now), joint_position=q, **kw)
+        np.testing.assert_allclose(late.joint_velocity, direct.joint_velocity, atol=1e-9)
+    # without the frame's joints the measurement is used as it is (the paper)
+    plain = PanTiltPbvsLaw().step(detection(seen_then), joint_position=q)
+    assert plain.info["delta_pan"] == pytest.approx(math.atan2(seen_then[0], seen_then[2]))
+    bad = PanTiltPbvsLaw().step(detection(seen_then), joint_position=[np.nan, 0.0], frame_joint_position=q_f)
+    assert bad.status == StepStatus.NON_FINITE_INPUT
+
+
 # -- the app on kinematic fakes (the simulated rigs are in tests/sim/test_pbvs.py) ----------------
 
 class KinematicPanTilt(PanTilt):

@@ -50,7 +50,16 @@ def test_arrays_are_raw_little_endian_after_the_header() -> None:
     qd = np.array([0.1, -0.2, 0.3])
     data = bytes(wire.command(Kind.JOINT_VELOCITY, velocity=qd, sequence=7, stamp=1.5))
     magic, version, kind, flags, n, fid_len, seq, stamp, payload_len, _ = wire.HEADER.unpack_from(data)
-    assert (magic, version, kind, flags, n, fid_len, seq, stamp) == (b"DZ", 1, Kind.JOINT_VELOCITY, 0, 1, 0, 7, 1.5)
+    assert (magic, version, kind, flags, n, fid_len, seq, stamp) == (
+        b"DZ",
+        1,
+        Kind.JOINT_VELOCITY,
+        0,
+        1,
+        0,
+        7,
+        1.5,
+    )
     assert payload_len == 24
     assert data[-24:] == struct.pack("<3d", *qd)
     big_endian = wire.command(Kind.JOINT_VELOCITY, velocity=qd.astype(">f8"))
@@ -67,13 +76,18 @@ def test_state_messages_round_trip() -> None:
     assert wire.decode_odometry(wire.decode(bytes(wire.encode_odometry(odo)))) == odo
     samples = [
         ImuSample(np.array([0.0, 0.1, 0.2]), np.array([0.0, 0.0, 9.81]), 1.0),
-        ImuSample(np.array([0.3, 0.1, 0.2]), np.array([0.0, 0.1, 9.81]), 1.01, np.array([0.0, 0.0, 0.0, 1.0])),
+        ImuSample(
+            np.array([0.3, 0.1, 0.2]), np.array([0.0, 0.1, 9.81]), 1.01, np.array([0.0, 0.0, 0.0, 1.0])
+        ),
     ]
     back_s = wire.decode_imu_samples(wire.decode(bytes(wire.encode_imu_samples(samples))))
     assert back_s[0].orientation_xyzw is None
     np.testing.assert_array_equal(back_s[1].orientation_xyzw, [0, 0, 0, 1])
     np.testing.assert_array_equal(back_s[1].angular_velocity, samples[1].angular_velocity)
-    assert wire.decode_json(wire.decode(bytes(wire.encode_json({"a": [1, 2], "b": None})))) == {"a": [1, 2], "b": None}
+    assert wire.decode_json(wire.decode(bytes(wire.encode_json({"a": [1, 2], "b": None})))) == {
+        "a": [1, 2],
+        "b": None,
+    }
 
 
 def test_every_truncation_is_a_protocol_error() -> None:
@@ -156,9 +170,15 @@ def test_zenoh_config_from_a_rig_transport(tmp_path: object) -> None:
     d.write_text("# users\ncontroller:cpw\ndevice:dpw\nviewer:vpw\n")
     assert read_dictionary(d) == {"controller": "cpw", "device": "dpw", "viewer": "vpw"}
     tr = TransportConfig(
-        type="zenoh", namespace="lab/rig1", listen=["tcp/127.0.0.1:7447"],
+        type="zenoh",
+        namespace="lab/rig1",
+        listen=["tcp/127.0.0.1:7447"],
         auth={"user": "device", "password": "dpw", "dictionary_file": str(d)},
-        tls={"root_ca_certificate": "ca.pem", "listen_certificate": "dev.pem", "listen_private_key": "dev.key"},
+        tls={
+            "root_ca_certificate": "ca.pem",
+            "listen_certificate": "dev.pem",
+            "listen_private_key": "dev.key",
+        },
         access_control={"command_publishers": ["controller"]},
     )
     cfg = zenoh_config(tr)

@@ -29,7 +29,7 @@ from controllers.runner import CameraArmServo, RunResult, StepRecord, StopCriter
 from hal.config import RigConfig, load_rig, parse_rig
 from hal.errors import ConfigError, DepthServoError
 from hal.interfaces import Arm, DepthCamera, GroundTruth
-from hal.kinematics import inverse_kinematics, se3_exp, so3_exp, transform_inverse
+from hal.kinematics import inverse_kinematics, so3_exp, transform_inverse
 from hal.rig import Rig, build_rig
 from hal.types import DepthFrame
 
@@ -70,15 +70,28 @@ class ExperimentParams(BaseModel):
     )
 
 
+def default_law() -> DenseDepthParams:
+    """The experiment's law settings: the paper's lambda = 2.5 far from the goal, raised to 10 near
+    it (adaptive gain lambda(x) = 7.5 exp(-100 x) + 2.5, x the RMS depth error in m) so that the
+    weakly observed in-plane motions finish within the paper's ~300 iterations; and a 2 cm floor on
+    the Tukey scale. Without that floor the MAD of a mostly planar scene (table top, floor) is the
+    sensor noise, and Tukey rejects every pixel that carries information about the in-plane
+    motions; with it, residuals above c * 2 cm = 9.4 cm (occluders, table/floor jumps) still get
+    weight 0."""
+    return DenseDepthParams(tukey_min_scale=0.02, adaptive_gain={"a": 7.5, "b": 100.0, "c": 2.5})
+
+
 class DenseDepthAppParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    law: DenseDepthParams = Field(default_factory=DenseDepthParams)
+    law: DenseDepthParams = Field(default_factory=default_law)
     max_iterations: int = Field(600, gt=0)
     time_budget_s: float = Field(60.0, gt=0)
-    converged_linear_m_s: float = Field(2e-4, gt=0, description="stop when |v| stays below (m/s)")
-    converged_angular_rad_s: float = Field(2e-3, gt=0, description="... and |w| below (rad/s)")
-    settle_steps: int = Field(5, gt=0, description="for this many consecutive steps")
+    converged_linear_m_s: float = Field(
+        3e-4, gt=0, description="stop when |v| averaged over settle_steps is below (m/s)"
+    )
+    converged_angular_rad_s: float = Field(1e-3, gt=0, description="... and the mean |w| below (rad/s)")
+    settle_steps: int = Field(15, gt=1, description="averaging window of the stop test (steps)")
     experiment: ExperimentParams = Field(default_factory=ExperimentParams)
 
 
@@ -131,7 +144,7 @@ class SimExperiment:
         base_T_flange = transform_inverse(world_T_base) @ world_T_camera @ transform_inverse(arm.e_T_c)
         return inverse_kinematics(arm.model, base_T_flange, q_hint)
 
-    def goal_T_camera(self) -> np.ndarray:
+    def goal_T_camera(self) -> np.ndarray:  # noqa: N802 - c*_T_c, as in the equations
         return transform_inverse(self.world_T_goal) @ self.camera.true_pose().matrix  # type: ignore[attr-defined]
 
     def _next_frame(self) -> None:
@@ -154,8 +167,8 @@ class SimExperiment:
         names = [n for n in ("bear", "blue_cylinder", "ball") if n in scene.objects]
         table = np.asarray(scene.info["table_center"], dtype=float)
 
-        def enter() -> None:  # a box is put into the view and stays
-            scene.add_object("intruder", _box_part(), _pose(table + [0.05, 0.10, 0.04]), "red_plastic")
+        def enter() -> None:  # a 30 cm tall box (someone's arm) enters the view and stays
+            scene.add_object("intruder", _box_part(), _pose(table + np.array([0.05, 0.12, 0.15])), "red_plastic")
 
         def remove(name: str) -> Any:
             return lambda: scene.remove_object(name)
@@ -166,19 +179,19 @@ class SimExperiment:
             obj = saved[name]
             return lambda: scene.add_object(name, obj.parts, obj.world_T_object, obj.material)
 
-        ev: dict[int, Any] = {15: enter}
+        ev: dict[int, Any] = {10: enter}
         if names:
-            ev[30] = remove(names[0])
-            ev[70] = put_back(names[0])
+            ev[20] = remove(names[0])
+            ev[45] = put_back(names[0])
         if len(names) > 1:
-            ev[45] = remove(names[1])
+            ev[30] = remove(names[1])
         return ev
 
 
 def _box_part() -> Any:
     from sim_backends.scenes import Box
 
-    return Box((0.06, 0.06, 0.08))
+    return Box((0.05, 0.05, 0.15))  # half extents (m)
 
 
 def _pose(xyz: np.ndarray) -> np.ndarray:
@@ -234,7 +247,9 @@ def apply_overrides(config: RigConfig, args: argparse.Namespace, source: str) ->
         try:
             w, h = (int(v) for v in str(args.resolution).lower().split("x"))
         except ValueError:
-            raise ConfigError(source, "--resolution", f"{args.resolution!r}: expected WxH, e.g. 320x240") from None
+            raise ConfigError(
+                source, "--resolution", f"{args.resolution!r}: expected WxH, e.g. 320x240"
+            ) from None
         cam_params["width"], cam_params["height"] = w, h
     if getattr(args, "reference", None) is not None:
         data["_reference"] = str(args.reference)
@@ -293,6 +308,7 @@ def run_experiment(config: RigConfig, source: str, out: Path, progress: bool = T
             linear_velocity_m_s=params.converged_linear_m_s,
             angular_velocity_rad_s=params.converged_angular_rad_s,
             settle_steps=params.settle_steps,
+            min_iterations=max(events, default=0) + params.settle_steps,
         )
         servo = CameraArmServo(
             law, camera, arm, rig.clock, criteria=criteria,

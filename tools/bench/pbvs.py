@@ -132,8 +132,57 @@ def sphere_at_angles(pan_offset_rad: float, tilt_offset_rad: float, range_m: flo
     return np.array([x * z, y * z, z])
 
 
+def _time_steps(law: PanTiltPbvsLaw, frames: list[DepthFrame], n: int) -> tuple[list[float], int]:
+    for _ in range(3):  # warm-up (imports, OpenCV allocations)
+        law.step(frames[0])
+    times, found = [], 0
+    for i in range(n):
+        frame = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        out = law.step(frame)
+        times.append((time.perf_counter() - t0) * 1e3)
+        found += out.status.value in ("ok", "converged")
+    times.sort()
+    return times, found
+
+
+def simulated_frames(count: int) -> list[DepthFrame]:
+    """Frames of the pybullet ToF camera (configs/pantilt_tof_tracking_sim.yaml's set-up) around
+    the sphere, or none when the simulator is not installed."""
+    try:
+        from hal.config import parse_rig
+        from hal.rig import build_rig
+    except ImportError:  # pragma: no cover - hal is always there
+        return []
+    data = {
+        "name": "bench_pbvs", "clock": {"type": "sim"},
+        "simulation": {"scene": "sphere_pole", "seed": 0, "options": {"distance": 1.2}},
+        "devices": {
+            "pan_tilt": {"kind": "pan_tilt", "backend": "sim.pantilt"},
+            "camera": {"kind": "depth_camera", "backend": "sim.tof", "mount": {"parent": "pan_tilt"},
+                       "params": {"fx": 154.4, "fy": 154.4, "cx": 87.5, "cy": 71.5}},
+        },
+    }
+    try:
+        rig = build_rig(parse_rig(data))
+    except Exception:  # no pybullet or no simulated backends: the synthetic figures stand alone
+        return []
+    frames = []
+    with rig:
+        rng = np.random.default_rng(2)
+        for i in range(count):
+            rig["pan_tilt"].teleport(np.radians([-19.0, -19.5]) + rng.uniform(-0.25, 0.25, 2))
+            frames.append(rig["camera"].capture(sequence=i))
+    return frames
+
+
 def run(quick: bool = False) -> dict[str, float | int | str]:
-    """Median and 95th percentile time of detection + law over noisy 176 x 144 frames."""
+    """Median and 95th percentile time of detection + law per 176 x 144 frame.
+
+    ``median_step_ms``: analytic ToF-like frames (:func:`synthetic_tof_frame`);
+    ``sim_median_step_ms``: frames of the pybullet ToF camera in the sphere_pole scene (floor, table,
+    wall, pole: more regions to examine), when the simulator is available.
+    """
     law = PanTiltPbvsLaw()
     n = 40 if quick else 300
     rng = np.random.default_rng(1)
@@ -142,17 +191,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         ang = rng.uniform(-0.3, 0.3, size=2)
         centre = sphere_at_angles(ang[0], ang[1] * 0.8, rng.uniform(0.7, 2.0))
         frames.append(synthetic_tof_frame(spheres=[(centre, 0.05)], seed=i, background_depth=2.5))
-    times, found = [], 0
-    for _ in range(3):  # warm-up (imports, OpenCV allocations)
-        law.step(frames[0])
-    for i in range(n):
-        frame = frames[i % len(frames)]
-        t0 = time.perf_counter()
-        out = law.step(frame)
-        times.append((time.perf_counter() - t0) * 1e3)
-        found += out.status.value in ("ok", "converged")
-    times.sort()
-    return {
+    times, found = _time_steps(law, frames, n)
+    out: dict[str, float | int | str] = {
         "frames": n,
         "resolution": f"{TOF_INTRINSICS.width}x{TOF_INTRINSICS.height}",
         "median_step_ms": statistics.median(times),
@@ -160,3 +200,11 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "detection_rate": found / n,
         "goal_ms": 5.0,
     }
+    sim = simulated_frames(10 if quick else 40)
+    if sim:
+        m = 30 if quick else 200
+        sim_times, sim_found = _time_steps(law, sim, m)
+        out["sim_median_step_ms"] = statistics.median(sim_times)
+        out["sim_p95_step_ms"] = sim_times[int(0.95 * (m - 1))]
+        out["sim_detection_rate"] = sim_found / m
+    return out

@@ -8,11 +8,16 @@ period between reads while the carrying robot moves (so that no frame is a cache
   scene (seed 000), the arm following a small camera twist;
 * ``tof_176x144_fps``: the time-of-flight camera on the PW70 pan-tilt, sphere scene (seed 002);
 * ``kinect_320x240_render_ms`` / ``kinect_320x240_model_ms``: the split of one 320x240 frame
-  between rendering and the noise model.
+  between rendering and the noise model;
+* ``load_average_1min``: the machine's load when the run started (the figures are CPU-bound:
+  other processes on the 2 cores lower them).
+
+Each rate is the median over batches of 15 frames (robust to short load spikes).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -70,10 +75,16 @@ def _fps(config: dict[str, Any], frames: int, move: str) -> tuple[float, dict[st
 
         for i in range(3):  # warm-up
             one(i)
-        t0 = time.perf_counter()
-        for i in range(frames):
-            one(i)
-        fps = frames / (time.perf_counter() - t0)
+        rates = []
+        done = 0
+        while done < frames:
+            batch = min(15, frames - done)
+            t0 = time.perf_counter()
+            for i in range(done, done + batch):
+                one(i)
+            rates.append(batch / (time.perf_counter() - t0))
+            done += batch
+        fps = float(np.median(rates))
         split: dict[str, float] = {}
         if hasattr(cam, "render_truth"):
             n = max(frames // 2, 3)
@@ -94,7 +105,7 @@ def _fps(config: dict[str, Any], frames: int, move: str) -> tuple[float, dict[st
 def run(quick: bool = False) -> dict[str, object]:
     """Measure the camera rates; ``quick`` uses fewer frames."""
     n = 15 if quick else 90
-    out: dict[str, object] = {}
+    out: dict[str, object] = {"load_average_1min": round(os.getloadavg()[0], 2)}
     fps, split = _fps(_kinect_rig(320, 240), n, "arm")
     out["kinect_320x240_fps"] = round(fps, 2)
     out["kinect_320x240_render_ms"] = round(split.get("render_ms", float("nan")), 2)

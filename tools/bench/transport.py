@@ -34,8 +34,12 @@ from hal.transport import wire
 from hal.types import CameraIntrinsics, DepthFrame
 
 WIDTH, HEIGHT, RATE_HZ = 320, 240, 30.0
-KEYS = {"wire": "bench/transport/wire", "raw": "bench/transport/raw",
-        "wire_flood": "bench/transport/wire_flood", "raw_flood": "bench/transport/raw_flood"}
+KEYS = {
+    "wire": "bench/transport/wire",
+    "raw": "bench/transport/raw",
+    "wire_flood": "bench/transport/wire_flood",
+    "raw_flood": "bench/transport/raw_flood",
+}
 READY = "bench/transport/ready"
 RAW_HEADER = struct.Struct("<dq")
 
@@ -117,7 +121,7 @@ class _Collector:
     def wire_cb(self, name: str) -> Any:
         def cb(sample: zenoh.Sample) -> None:
             try:
-                msg = wire.decode(sample.payload.to_bytes(), copy=True)
+                msg = wire.decode(sample.payload.to_bytes())  # read-only views, as the proxy
                 frame = wire.decode_depth_frame(msg)
             except Exception:
                 with self.lock:
@@ -128,6 +132,7 @@ class _Collector:
                 self.latency[name].append(now - frame.timestamp)
                 self.arrival[name].append(now)
                 self.seqs[name].add(frame.sequence)
+
         return cb
 
     def raw_cb(self, name: str) -> Any:
@@ -139,6 +144,7 @@ class _Collector:
                 self.latency[name].append(now - stamp)
                 self.arrival[name].append(now)
                 self.seqs[name].add(seq)
+
         return cb
 
 
@@ -157,8 +163,10 @@ def run(quick: bool = False) -> dict[str, object]:
     port = _free_port()
     session = zenoh.open(_config([f"tcp/127.0.0.1:{port}"], []))
     col = _Collector()
-    subs = [session.declare_subscriber(KEYS[k], col.wire_cb(k) if k.startswith("wire") else col.raw_cb(k))
-            for k in KEYS]
+    subs = [
+        session.declare_subscriber(KEYS[k], col.wire_cb(k) if k.startswith("wire") else col.raw_cb(k))
+        for k in KEYS
+    ]
     token = session.liveliness().declare_token(READY)
     root = Path(__file__).resolve().parents[2]
     child = subprocess.Popen(

@@ -16,6 +16,7 @@ import threading
 from types import FrameType
 
 from hal.config import load_rig
+from hal.errors import ConfigError
 from hal.rig import build_rig
 from hal.transport.server import RigServer
 from hal.transport.session import DEFAULT_ENDPOINT, check_namespace, open_session, verifier_for
@@ -28,15 +29,28 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("config", metavar="CONFIG", help="rig YAML file")
     p.add_argument("--device", action="append", metavar="NAME", help="serve only this device (repeatable)")
     p.add_argument("--namespace", help="key namespace (default: transport.namespace of the rig)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help=f"listen endpoint, repeatable (default: transport.listen, else {DEFAULT_ENDPOINT})")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="connect endpoint, e.g. a zenohd router (default: transport.connect)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"listen endpoint, repeatable (default: transport.listen, else {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="connect endpoint, e.g. a zenohd router (default: transport.connect)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--tick-ms", type=float, default=5.0, help="server loop period (ms, default 5)")
-    p.add_argument("--state-ms", type=float, default=10.0, help="joint state / odometry period (ms, default 10)")
-    p.add_argument("--activate", action="store_true",
-                   help="activate motion devices at once (default: on a client's 'activate')")
+    p.add_argument(
+        "--state-ms", type=float, default=10.0, help="joint state / odometry period (ms, default 10)"
+    )
+    p.add_argument(
+        "--activate",
+        action="store_true",
+        help="activate motion devices at once (default: on a client's 'activate')",
+    )
     p.set_defaults(func=run)
 
 
@@ -47,6 +61,13 @@ def run(args: argparse.Namespace) -> int:
     listen = args.listen if args.listen is not None else (list(transport.listen) or [DEFAULT_ENDPOINT])
     connect = args.connect if args.connect is not None else list(transport.connect)
     verifier = verifier_for(transport)
+    unknown = [d for d in args.device or [] if d not in config.devices]
+    if unknown:
+        raise ConfigError(
+            args.config,
+            "--device",
+            f"{', '.join(unknown)}: not a device of this rig (devices: {', '.join(config.devices)})",
+        )
     rig = build_rig(config, source=args.config, only=args.device)
     stop = threading.Event()
 
@@ -59,13 +80,23 @@ def run(args: argparse.Namespace) -> int:
     server = None
     try:
         session = open_session(transport, listen=listen, connect=connect)
-        server = RigServer(rig, session, namespace=namespace, devices=args.device, verifier=verifier,
-                           tick_s=args.tick_ms / 1000.0, state_period_s=args.state_ms / 1000.0,
-                           activate_all=args.activate)
+        server = RigServer(
+            rig,
+            session,
+            namespace=namespace,
+            devices=args.device,
+            verifier=verifier,
+            tick_s=args.tick_ms / 1000.0,
+            state_period_s=args.state_ms / 1000.0,
+            activate_all=args.activate,
+        )
         server.start()
         names = ", ".join(s.device.name for s in server.servers)
-        print(f"depthservo serve: {names} of rig {config.name!r} under {namespace}/ on {', '.join(listen)}"
-              + (" (commands authenticated)" if verifier is not None else ""), flush=True)
+        print(
+            f"depthservo serve: {names} of rig {config.name!r} under {namespace}/ on {', '.join(listen)}"
+            + (" (commands authenticated)" if verifier is not None else ""),
+            flush=True,
+        )
         server.serve(stop, duration=args.duration)
     finally:
         if server is not None:
