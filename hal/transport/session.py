@@ -37,6 +37,7 @@ Key layout under the rig namespace ``ns`` (see :class:`DeviceKeys`, :class:`Cont
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import re
@@ -265,12 +266,36 @@ def open_session(
     """Open a Zenoh session for this node; a failure is a :class:`DepthServoError` with the cause."""
     cfg = zenoh_config(transport, listen=listen, connect=connect)
     try:
-        return zenoh.open(cfg)
+        session = zenoh.open(cfg)
     except Exception as exc:
         eps = listen if listen is not None else transport.listen
         raise DepthServoError(
             f"cannot open a Zenoh session (listen {eps}): {exc}; is the port already in use?"
         ) from None
+    close_at_exit(session)
+    return session
+
+
+_OPEN_SESSIONS: list[zenoh.Session] = []
+
+
+def close_at_exit(session: zenoh.Session) -> None:
+    """Close ``session`` when the interpreter exits if nobody did: a Zenoh session with Python
+    callbacks still open at interpreter shutdown can hang the process."""
+    if not _OPEN_SESSIONS:
+        atexit.register(_close_open_sessions)
+    _OPEN_SESSIONS[:] = [s for s in _OPEN_SESSIONS if not s.is_closed()]
+    _OPEN_SESSIONS.append(session)
+
+
+def _close_open_sessions() -> None:
+    for s in _OPEN_SESSIONS:
+        if not s.is_closed():
+            try:
+                s.close()
+            except Exception as exc:  # shutting down anyway
+                log.debug("closing a Zenoh session at exit: %s", exc)
+    _OPEN_SESSIONS.clear()
 
 
 def signer_for(transport: TransportConfig) -> Signer | None:

@@ -168,7 +168,8 @@ class SimExperiment:
         table = np.asarray(scene.info["table_center"], dtype=float)
 
         def enter() -> None:  # a 30 cm tall box (someone's arm) enters the view and stays
-            scene.add_object("intruder", _box_part(), _pose(table + np.array([0.05, 0.12, 0.15])), "red_plastic")
+            where = _pose(table + np.array([0.05, 0.12, 0.15]))
+            scene.add_object("intruder", _box_part(), where, "red_plastic")
 
         def remove(name: str) -> Any:
             return lambda: scene.remove_object(name)
