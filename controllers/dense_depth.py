@@ -299,15 +299,14 @@ def _pair_gradient_into(
     cv2.divide(num, den, dst=zx, scale=0.5 * scale)
 
 
-def _slope_ok_into(out: NDArray[np.bool_], z: F32Array, zx: F32Array, zy: F32Array, max_slope: float,
-                   ws: _Workspace) -> None:
+def _slope_ok_into(
+    out: NDArray[np.bool_], z: F32Array, zx: F32Array, zy: F32Array, max_slope: float, ws: _Workspace
+) -> None:
     """|grad Z|^2 <= (max_slope Z)^2: not a depth discontinuity nor a grazing surface."""
     g2, t = ws.f("t0"), ws.f("t1")
     np.multiply(zx, zx, out=g2)
-    np.multiply(zy, zy, out=t)
-    g2 += t
-    np.multiply(z, z, out=t)
-    t *= F32(max_slope * max_slope)
+    cv2.accumulateSquare(zy, g2)  # g2 += zy^2 in one pass
+    cv2.multiply(z, z, dst=t, scale=max_slope * max_slope)
     np.less_equal(g2, t, out=out)
 
 
@@ -385,6 +384,43 @@ def _rows_into(
     return out
 
 
+def _rows_f32(
+    out: F32Array,
+    z: F32Array,
+    zx: F32Array,
+    zy: F32Array,
+    grid: _Grid,
+    a: int,
+    b: int,
+    weight: F32Array | None,
+    tmp: F32Array,
+) -> F32Array:
+    """:func:`_rows_into` for float32 pixels a:b of a grid, with fused OpenCV passes.
+
+    Same formula (L_Z = [n, P x n], optionally weighted) in 15 passes instead of 18:
+    ``cv2.accumulateProduct`` fuses "+= u v" and the grid's negated coordinates turn the
+    subtractions into such accumulations.
+    """
+    x, y, nx, ny = grid.x[a:b], grid.y[a:b], grid.neg_x[a:b], grid.neg_y[a:b]
+    r0, r1, r2, r3, r4, r5 = out
+    np.divide(F32(1.0) if weight is None else weight, z, out=tmp)  # w / Z
+    np.multiply(zx, tmp, out=r0)  # w n_x = w Z_x / Z
+    np.multiply(zy, tmp, out=r1)  # w n_y
+    np.multiply(nx, r0, out=r2)
+    cv2.accumulateProduct(ny, r1, r2)
+    r2 -= F32(1.0) if weight is None else weight  # w n_z = w (-1 - x n_x - y n_y)
+    np.multiply(y, r2, out=r3)
+    r3 -= r1
+    r3 *= z  # Z (y n_z - n_y)
+    np.multiply(nx, r2, out=r4)
+    r4 += r0
+    r4 *= z  # Z (n_x - x n_z)
+    np.multiply(x, r1, out=r5)
+    cv2.accumulateProduct(ny, r0, r5)
+    r5 *= z  # Z (x n_y - y n_x)
+    return out
+
+
 def interaction_matrix(
     Z: NDArray[np.floating],
     Zx: NDArray[np.floating],
@@ -415,10 +451,12 @@ def interaction_matrix(
 
 @dataclass
 class _Grid:
-    """Normalised coordinates of one set of intrinsics, flattened float32."""
+    """Normalised coordinates of one set of intrinsics (and their negatives), flattened float32."""
 
     x: F32Array
     y: F32Array
+    neg_x: F32Array
+    neg_y: F32Array
 
 
 @dataclass
@@ -485,9 +523,9 @@ class DenseDepthLaw:
         g = self._grids.get(intr)
         if g is None:
             xg, yg = intr.normalised_grid()
-            g = _Grid(
-                x=np.ascontiguousarray(xg, dtype=F32).ravel(), y=np.ascontiguousarray(yg, dtype=F32).ravel()
-            )
+            x = np.ascontiguousarray(xg, dtype=F32).ravel()
+            y = np.ascontiguousarray(yg, dtype=F32).ravel()
+            g = _Grid(x=x, y=y, neg_x=-x, neg_y=-y)
             if len(self._grids) >= 4:
                 self._grids.clear()
             self._grids[intr] = g
@@ -504,8 +542,11 @@ class DenseDepthLaw:
         """Validity, smoothing (and gradient) of one map into ``ws``; None if NaN/inf is refused."""
         p = self._params
         d = np.ascontiguousarray(depth, dtype=F32)
-        # A finite sum proves every value finite (inf or NaN would propagate); else check exactly.
-        nonfinite = not math.isfinite(float(np.sum(d))) and not bool(np.isfinite(d).all())
+        # A finite sum proves every value finite (inf or NaN would propagate); else check exactly
+        # (the sum may also overflow on absurd but finite values).
+        with np.errstate(invalid="ignore", over="ignore"):
+            total = float(np.sum(d))
+        nonfinite = not math.isfinite(total) and not bool(np.isfinite(d).all())
         if nonfinite and p.reject_non_finite:
             return None
         valid, t = ws.b("valid"), ws.b("tmp")
@@ -550,8 +591,8 @@ class DenseDepthLaw:
         if prep is not None and mode == "desired":
             assert prep.zx is not None and prep.zy is not None
             g = self._grid(reference.intrinsics)
-            cache.rows = _rows_into(
-                ws.rows("rows"), prep.z.ravel(), prep.zx.ravel(), prep.zy.ravel(), g.x, g.y, None,
+            cache.rows = _rows_f32(
+                ws.rows("rows"), prep.z.ravel(), prep.zx.ravel(), prep.zy.ravel(), g, 0, g.x.size, None,
                 ws.f("t0").ravel(),
             )
         self._ref = cache
@@ -589,12 +630,17 @@ class DenseDepthLaw:
                 **_HOLD_INFO,
             )
         shape = intr.shape
-        if frame.depth.shape != shape or reference.depth.shape != shape or min(shape) < 3:
+        if frame.depth.shape != shape or reference.depth.shape != shape:
             return LawOutput.hold(
                 StepStatus.MISMATCHED_INPUT,
-                reason=f"shapes: current {frame.depth.shape}, reference {reference.depth.shape}, "
-                f"intrinsics {shape} (need equal, at least 3 x 3)",
+                reason=f"shapes differ: current {frame.depth.shape}, reference {reference.depth.shape}, "
+                f"intrinsics {shape}",
                 **_HOLD_INFO,
+            )
+        if min(shape) < 3:
+            return LawOutput.hold(
+                StepStatus.TOO_FEW_VALID_PIXELS,
+                reason=f"image {shape} too small for a 3 x 3 gradient", **_HOLD_INFO,
             )
         ref = self._reference(reference)
         if ref.nonfinite or ref.prepared is None:
@@ -637,9 +683,7 @@ class DenseDepthLaw:
             err_img = np.divide(err, used_f)  # fresh: returned in info
         # Tukey weights (eq. 13): median and MAD of the error, then the biweight.
         med = masked_median(err_img, n)
-        dev = ws.f("t0")
-        np.subtract(err_img, F32(med), out=dev)
-        np.abs(dev, out=dev)
+        dev = cv2.absdiff(err_img, med, dst=ws.f("t0"))  # |e - med|, NaN stays NaN
         # (the 1e-12 m floor only matters with tukey_min_scale = 0 and MAD = 0: it gives the
         # sigma -> 0 limit, weight 1 at the median and 0 elsewhere, without dividing by zero)
         sigma = max(MAD_TO_SIGMA * masked_median(dev, n), p.tukey_min_scale, 1e-12)
@@ -700,14 +744,15 @@ class DenseDepthLaw:
         ``dev`` = |e - med(e)| (NaN where unused, hence weight 0), so w = fmax(1 - (dev / (c
         sigma))^2, 0)^2 (eq. 13).
 
-        With A = [D L_Z, D e]^T (7 rows), the 7 x 7 Gram matrix A A^T holds H, g and |D e|^2; its
-        upper triangle is 7 matrix-vector products A[:j+1] a_j (fewer calls and memory passes
-        than 28 dot products; level-3 BLAS is slow for this 7 x N shape). Large images go in
-        chunks so that a chunk's rows are still in cache for the products. Sums in float64.
+        With A = [D L_Z, D e]^T (7 rows), the 7 x 7 Gram matrix A A^T holds H, g and |D e|^2:
+        its upper triangle is 28 dot products. (Level-3 BLAS is slow for this 7 x N shape, and
+        OpenBLAS runs matrix-vector products of this size on several threads, which collapses
+        when the cores are busy; its dot products stay on the calling thread.) Large images go
+        in chunks so that a chunk's rows are still in cache for the products. Sums in float64.
         """
         p = self._params
         wf, devf, errf = weights.ravel(), dev.ravel(), err.ravel()
-        inv = F32(1.0 / (p.tukey_c * sigma))
+        inv2 = 1.0 / (p.tukey_c * sigma) ** 2
         zf, zxf, zyf = z.ravel(), zx.ravel(), zy.ravel()
         npix = wf.size
         chunk = -(-npix // -(-npix // _CHUNK))  # equal chunks of at most _CHUNK pixels
@@ -718,9 +763,8 @@ class DenseDepthLaw:
             b = min(a + chunk, npix)
             k = b - a
             w = wf[a:b]
-            np.multiply(devf[a:b], inv, out=w)  # |u| / c
-            np.multiply(w, w, out=w)
-            np.subtract(F32(1.0), w, out=w)
+            cv2.multiply(devf[a:b].reshape(1, k), devf[a:b].reshape(1, k), dst=w.reshape(1, k), scale=inv2)
+            np.subtract(F32(1.0), w, out=w)  # 1 - (u / c)^2
             np.fmax(w, F32(0.0), out=w)  # |u| > c -> 0; NaN (unused) -> 0
             np.multiply(w, w, out=w)
             rows = a_buf[:, :k]
@@ -728,9 +772,11 @@ class DenseDepthLaw:
             if ref_rows is not None:
                 np.multiply(ref_rows[:, a:b], w, out=rows[:6])
             else:
-                _rows_into(rows[:6], zf[a:b], zxf[a:b], zyf[a:b], grid.x[a:b], grid.y[a:b], w, tmp_buf[:k])
-            for j in range(7):
-                gram[: j + 1, j] += np.dot(rows[: j + 1], rows[j])
+                _rows_f32(rows[:6], zf[a:b], zxf[a:b], zyf[a:b], grid, a, b, w, tmp_buf[:k])
+            for i in range(7):
+                ri = rows[i]
+                for j in range(i, 7):
+                    gram[i, j] += np.dot(ri, rows[j])
         lower = gram.T.copy()  # only the upper triangle was accumulated
         np.fill_diagonal(lower, 0.0)
         gram += lower

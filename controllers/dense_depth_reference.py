@@ -8,7 +8,8 @@ directly from the paper (Teulière & Marchand, IROS 2012):
 * 3x3 Gaussian (1-2-1 binomial) smoothing over valid neighbours, by explicit loops over the
   nine offsets of the stencil;
 * 3x3 derivative over valid neighbours: the central differences of the three rows (columns)
-  whose two ends are valid, averaged with weights 1-2-1, times the focal length;
+  whose two ends are valid, averaged with weights 1-2-1, times the focal length; pixels with
+  |grad Z| > max_depth_slope Z dropped (the law's discontinuity test);
 * interaction matrix stacked from eq. 7-10, L_Z = L_PZ - Z_x L_x - Z_y L_y, built from the three
   explicit 1 x 6 matrices;
 * Tukey weights from np.median and the MAD (eq. 13);
@@ -123,7 +124,10 @@ def reference_tukey(residuals: NDArray, c: float, min_scale: float) -> tuple[NDA
     return w, med, sigma
 
 
-def _prepared(depth: NDArray, frame: DepthFrame, params: DenseDepthParams):  # type: ignore[no-untyped-def]
+def _prepared(
+    depth: NDArray, frame: DepthFrame, params: DenseDepthParams
+) -> tuple[NDArray[np.bool_], NDArray, NDArray, NDArray, NDArray[np.bool_]]:
+    """(valid, smoothed Z, Z_x, Z_y, support incl. the depth-slope test) of one map."""
     mask = reference_valid(depth, params)
     z = reference_smooth(depth, mask) if params.smoothing else np.where(mask, depth.astype(np.float64), 0.0)
     zx, zy, sup = reference_gradient(z, mask, frame.intrinsics.fx, frame.intrinsics.fy)

@@ -84,6 +84,31 @@ def _scalar_info(info: dict[str, Any]) -> dict[str, float]:
     return {k: float(v) for k, v in info.items() if isinstance(v, (int, float, np.floating, bool))}
 
 
+class ConvergenceMonitor:
+    """The stop rule of :class:`StopCriteria`, fed one law output per step."""
+
+    def __init__(self, criteria: StopCriteria) -> None:
+        self.criteria = criteria
+        self.steps = 0
+        self._window: deque[np.ndarray] = deque(maxlen=criteria.settle_steps)
+
+    def update(self, out: LawOutput) -> bool:
+        """True once the run has converged (and ran at least ``min_iterations`` steps)."""
+        crit = self.criteria
+        self.steps += 1
+        v = out.twist.vector if out.twist is not None else np.zeros(6)
+        if out.status == StepStatus.OK:
+            self._window.append(v)
+        else:
+            self._window.clear()
+        mean_v = np.mean(self._window, axis=0) if self._window else v
+        slow = len(self._window) == self._window.maxlen and (
+            np.linalg.norm(mean_v[:3]) < crit.linear_velocity_m_s
+            and np.linalg.norm(mean_v[3:]) < crit.angular_velocity_rad_s
+        )
+        return (slow or out.status == StepStatus.CONVERGED) and self.steps >= crit.min_iterations
+
+
 class CameraArmServo:
     """Run a camera-frame law against a camera on an arm until it converges or a budget runs out."""
 
@@ -114,18 +139,26 @@ class CameraArmServo:
             return np.zeros(self.arm.limits.dof)
         return self.arm.set_twist(twist)
 
+    def step(self, reference: Any) -> tuple[LawOutput, DepthFrame, np.ndarray]:
+        """One iteration: read a frame, run the law, command the arm (or stop it when it holds).
+
+        Returns the law's output, the frame and the joint velocities sent. Device errors propagate
+        (the caller decides: :meth:`run` stops, a controller service holds and retries).
+        """
+        frame = self.camera.read(timeout=1.0)
+        out = self.law.step(frame, reference)
+        return out, frame, self._command(out)
+
     def run(self, reference: Any) -> RunResult:
         crit = self.criteria
         records: list[StepRecord] = []
         wall0, t0 = time.perf_counter(), self.clock.now()
         reason, converged = "max_iterations", False
-        window: deque[np.ndarray] = deque(maxlen=crit.settle_steps)
+        monitor = ConvergenceMonitor(crit)
         t_next = t0
         try:
             for it in range(crit.max_iterations):
-                frame = self.camera.read(timeout=1.0)
-                out = self.law.step(frame, reference)
-                qd = self._command(out)
+                out, frame, qd = self.step(reference)
                 v = out.twist.vector if out.twist is not None else np.zeros(6)
                 rec = StepRecord(
                     iteration=it,
@@ -147,16 +180,7 @@ class CameraArmServo:
                 records.append(rec)
                 if self.on_step is not None:
                     self.on_step(rec, out, frame)
-                if out.status == StepStatus.OK:
-                    window.append(v)
-                else:
-                    window.clear()
-                mean_v = np.mean(window, axis=0) if window else v
-                slow = len(window) == window.maxlen and (
-                    np.linalg.norm(mean_v[:3]) < crit.linear_velocity_m_s
-                    and np.linalg.norm(mean_v[3:]) < crit.angular_velocity_rad_s
-                )
-                if (slow or out.status == StepStatus.CONVERGED) and it + 1 >= crit.min_iterations:
+                if monitor.update(out):
                     converged, reason = True, "converged"
                     break
                 if self.clock.now() - t0 >= crit.time_budget_s:

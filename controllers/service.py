@@ -56,7 +56,7 @@ from hal.config import TransportConfig
 from hal.errors import DepthServoError, DeviceLost, DeviceTimeout, ProtocolError
 from hal.transport import wire
 from hal.transport.security import AccessDenied, Signer, Verifier
-from hal.transport.session import ControllerKeys, open_session, signer_for, verifier_for
+from hal.transport.session import ControllerKeys, close_at_exit, open_session, signer_for, verifier_for
 from hal.transport.wire import Kind, Role
 from hal.types import DepthFrame
 
@@ -164,6 +164,7 @@ class ControllerService:
             verifier = verifier if verifier is not None else verifier_for(session_config)
         else:
             self.session = zenoh.open(session_config)
+            close_at_exit(self.session)
         self.verifier = verifier
         self._wall = WallClock()
         self._status_pub = self.session.declare_publisher(

@@ -29,7 +29,7 @@ def show_depth(ax: plt.Axes, depth: np.ndarray, title: str, vmin: float | None =
     """Depth image with invalid pixels (0 / NaN) shown in white."""
     shown = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan)
     cm = matplotlib.colormaps[cmap].copy()
-    cm.set_bad("white")
+    cm = cm.with_extremes(bad="white")
     im = ax.imshow(shown, cmap=cm, vmin=vmin, vmax=vmax)
     ax.set_title(title, fontsize=9)
     ax.axis("off")

@@ -41,6 +41,7 @@ import atexit
 import json
 import logging
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -280,10 +281,21 @@ _OPEN_SESSIONS: list[zenoh.Session] = []
 
 
 def close_at_exit(session: zenoh.Session) -> None:
-    """Close ``session`` when the interpreter exits if nobody did: a Zenoh session with Python
-    callbacks still open at interpreter shutdown can hang the process."""
+    """Close ``session`` when the interpreter exits if nobody did.
+
+    Zenoh runs Python callbacks in non-daemon threads that only end when their session closes, and
+    the interpreter joins non-daemon threads *before* ``atexit`` handlers: a session left open would
+    hang the process at exit. So the sessions are closed from the hook that runs before that join
+    (``threading._register_atexit``, as ``concurrent.futures`` does), or from ``atexit`` otherwise.
+    """
     if not _OPEN_SESSIONS:
-        atexit.register(_close_open_sessions)
+        register = getattr(threading, "_register_atexit", None)
+        try:
+            if register is None:
+                raise RuntimeError("no threading exit hook")
+            register(_close_open_sessions)
+        except RuntimeError:  # no hook, or the interpreter is already shutting down
+            atexit.register(_close_open_sessions)
     _OPEN_SESSIONS[:] = [s for s in _OPEN_SESSIONS if not s.is_closed()]
     _OPEN_SESSIONS.append(session)
 

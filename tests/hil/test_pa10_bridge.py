@@ -213,8 +213,10 @@ def test_servo_converges_through_a_lossy_reordering_link() -> None:
     backend = ArmBackend(sim_arm)
     server_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=1)
     client_sock = LossySocket(_udp(), loss=0.1, dup=0.1, reorder=0.1, seed=2)
-    server = PA10BridgeServer(backend, sock=server_sock, heartbeat_timeout_s=0.15).start()
-    arm = _client(server, sock=client_sock)
+    # this test is about loss, duplication and reordering, not timing: generous timeouts keep a
+    # loaded CI machine's thread stalls from counting as link failures
+    server = PA10BridgeServer(backend, sock=server_sock, heartbeat_timeout_s=0.4).start()
+    arm = _client(server, sock=client_sock, state_timeout_s=0.4)
     try:
         with arm:
             b_T_e = arm.end_effector_pose().matrix

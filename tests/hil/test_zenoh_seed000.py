@@ -5,7 +5,8 @@ The server process sets the experiment up as the in-process demo does (the refer
 at the desired pose, then the seeded initial displacement), runs the simulation in real time and
 answers the ground-truth pose error; the controller process gets Z* through the service's
 ``retarget`` (a depth frame over the wire), is started through ``start`` and servoes until the
-camera twist stays below the demo's convergence thresholds.
+camera twist stays below the demo's convergence thresholds. The controller process is the real
+command line, ``depthservo run`` on a rig whose transport is zenoh.
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> N
                 log_path=tmp_path / "server.log",
             )
         )
-        procs.append(zf.spawn("seed000-control", str(remote_path), log_path=tmp_path / "controller.log"))
+        # the controller is the real command line: `depthservo run` on a rig with transport zenoh
+        procs.append(zf.spawn_cli("run", str(remote_path), log_path=tmp_path / "controller.log"))
         # meanwhile, the same experiment in-process (lockstep simulated time)
         local = run_experiment(
             parse_rig({**served, "transport": {"type": "local"}}),
@@ -72,7 +74,7 @@ def test_seed000_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) -> N
             assert zf.wait_for(ref_path.exists, 30.0, 0.05), (tmp_path / "server.log").read_text()[-2000:]
             time.sleep(0.1)
             ref = np.load(ref_path)
-            client = ControllerClient(session, ns, "dense", timeout_s=5.0)
+            client = ControllerClient(session, ns, "dense_depth", timeout_s=5.0)
             statuses: list[dict[str, Any]] = []
             client.subscribe_status(statuses.append)
             assert zf.wait_for(lambda: _ready(client), 30.0, 0.1), (tmp_path / "controller.log").read_text()[

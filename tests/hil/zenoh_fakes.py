@@ -426,67 +426,6 @@ def seed000_serve_main(argv: list[str]) -> int:
     return 0
 
 
-def seed000_control_main(argv: list[str]) -> int:
-    """The dense depth law (seed 000) as a controller service on the remote rig."""
-    from controllers.base import StepStatus
-    from controllers.dense_depth import DenseDepthLaw
-    from controllers.service import ControllerService, StepReport
-    from hal.config import load_rig
-    from hal.rig import build_rig
-    from tools.apps.dense_depth import DenseDepthAppParams
-
-    ap = argparse.ArgumentParser(prog="zenoh_fakes seed000-control")
-    ap.add_argument("config")
-    a = ap.parse_args(argv)
-    config = load_rig(a.config)
-    assert config.controller is not None
-    params = DenseDepthAppParams.model_validate(config.controller.params)
-    rig = build_rig(config, source=a.config)
-    rig.activate()
-    camera, arm = rig["camera"], rig["arm"]
-    assert isinstance(camera, DepthCamera) and isinstance(arm, Arm)
-    law = DenseDepthLaw(params.law)
-    settled = 0
-
-    def step(reference: Any) -> StepReport:
-        nonlocal settled
-        if reference is None:
-            arm.stop()
-            return StepReport(StepStatus.NO_REFERENCE.value)
-        frame = camera.read(timeout=1.0)
-        out = law.step(frame, reference)
-        v = out.twist.vector if out.twist is not None else np.zeros(6)
-        if out.moving and np.all(np.isfinite(v)):
-            arm.set_twist(out.twist)  # type: ignore[arg-type]
-        else:
-            arm.stop()
-        slow = (
-            np.linalg.norm(v[:3]) < params.converged_linear_m_s
-            and np.linalg.norm(v[3:]) < params.converged_angular_rad_s
-        )
-        # the demo's stop rule (controllers/runner.py CameraArmServo)
-        ok = out.status in (StepStatus.OK, StepStatus.CONVERGED)
-        settled = settled + 1 if ok and (slow or out.status == StepStatus.CONVERGED) else 0
-        return StepReport(
-            out.status.value,
-            float(out.error_norm),
-            {"v": float(np.linalg.norm(v[:3])), "w": float(np.linalg.norm(v[3:]))},
-            done=settled >= params.settle_steps,
-        )
-
-    session = next(v for k, v in rig.context.resources.items() if k.startswith("zenoh.session"))
-    svc = ControllerService(session, config.transport.namespace, "dense", step, on_stop=arm.stop)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    print(json.dumps({"controller": "dense", "ready": True}), flush=True)
-    try:
-        svc.spin(stop)
-    finally:
-        svc.close()
-        rig.close()
-    return 0
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -499,8 +438,6 @@ def main(argv: list[str] | None = None) -> int:
         return control_main(argv[1:])
     if argv and argv[0] == "seed000-serve":
         return seed000_serve_main(argv[1:])
-    if argv and argv[0] == "seed000-control":
-        return seed000_control_main(argv[1:])
     print("usage: python -m tests.hil.zenoh_fakes serve|control ...", file=sys.stderr)
     return 2
 

@@ -305,6 +305,43 @@ def test_bad_inputs_hold_still_with_a_status(scene: Scene) -> None:
     assert law.step(_frame(moved, intr), ref).status == StepStatus.OK
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    width=st.integers(1, 40),
+    height=st.integers(1, 30),
+    seed=st.integers(0, 2**31),
+    hole_fraction=st.floats(0.0, 1.0),
+    poison=st.sampled_from(["none", "nan", "inf", "negative", "huge"]),
+    interaction=st.sampled_from(["current", "desired", "mean"]),
+    reject_non_finite=st.booleans(),
+)
+def test_arbitrary_maps_never_raise_nor_output_non_finite(
+    width: int, height: int, seed: int, hole_fraction: float, poison: str, interaction: str,
+    reject_non_finite: bool,
+) -> None:
+    rng = np.random.default_rng(seed)
+    intr = CameraIntrinsics(fx=50.0, fy=50.0, cx=width / 2, cy=height / 2, width=width, height=height)
+    maps = []
+    for _ in range(2):
+        d = rng.uniform(0.3, 3.0, (height, width)).astype(np.float32)
+        d[rng.random(d.shape) < hole_fraction] = 0.0
+        if poison != "none":
+            bad = {"nan": np.nan, "inf": np.inf, "negative": -1.0, "huge": 1e30}[poison]
+            d.flat[rng.integers(0, d.size)] = bad
+        maps.append(_frame(d, intr))
+    law = DenseDepthLaw(DenseDepthParams(interaction=interaction, reject_non_finite=reject_non_finite,
+                                         min_valid_fraction=0.01))
+    out = law.step(maps[0], maps[1])
+    assert out.status in set(StepStatus)
+    assert out.twist is not None and np.all(np.isfinite(out.twist.vector))
+    if not out.moving:
+        assert out.status == StepStatus.CONVERGED or np.array_equal(out.twist.vector, np.zeros(6))
+    if poison in ("nan", "inf") and reject_non_finite and min(width, height) >= 3:
+        assert out.status == StepStatus.NON_FINITE_INPUT
+    if min(width, height) < 3:
+        assert out.status == StepStatus.TOO_FEW_VALID_PIXELS
+
+
 def test_rank_deficient_scenes_hold_still() -> None:
     intr = kinect_intrinsics(160, 120)
     law = DenseDepthLaw()

@@ -16,6 +16,8 @@ import argparse
 import json
 import logging
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -25,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controllers.base import LawOutput
 from controllers.dense_depth import DenseDepthLaw, DenseDepthParams
-from controllers.runner import CameraArmServo, RunResult, StepRecord, StopCriteria
+from controllers.runner import CameraArmServo, ConvergenceMonitor, RunResult, StepRecord, StopCriteria
 from hal.config import RigConfig, load_rig, parse_rig
 from hal.errors import ConfigError, DepthServoError
 from hal.interfaces import Arm, DepthCamera, GroundTruth
@@ -222,8 +224,78 @@ class DenseDepthApp:
     def main(cls, rig_path: str | None, args: argparse.Namespace) -> int:
         config = load_rig(rig_path) if rig_path else parse_rig(DEMO_RIG, "<demo rig>")
         config = apply_overrides(config, args, rig_path or "<demo rig>")
+        if config.transport.type == "zenoh":
+            return serve_controller(config, rig_path or "<demo rig>")
         summary = run_experiment(config, rig_path or "<demo rig>", Path(args.out), progress=not args.quiet)
         return 0 if summary["converged"] else 1
+
+
+def serve_controller(config: RigConfig, source: str, stop: threading.Event | None = None) -> int:
+    """``depthservo run`` with ``transport: zenoh``: the law as a controller service.
+
+    Other programs start, stop, re-target (a new reference depth map) and query it through
+    queryables under ``<namespace>/ctl/<controller type>/`` (controllers/service.py); its step
+    status is published. The reference comes from ``--reference`` (then it starts at once) or
+    from ``retarget``. A run finishes when the stop rule of the in-process demo holds. Runs until
+    SIGINT/SIGTERM (or ``stop`` is set).
+    """
+    from controllers.base import StepStatus
+    from controllers.service import ControllerService, StepReport
+    from hal.transport.session import verifier_for
+
+    assert config.controller is not None
+    params = DenseDepthAppParams.model_validate(config.controller.params)
+    rig = build_rig(config, source=source)
+    rig.activate()
+    try:
+        camera = rig[config.controller.devices["camera"]]
+        arm = rig[config.controller.devices["arm"]]
+        assert isinstance(camera, DepthCamera) and isinstance(arm, Arm)
+        servo = CameraArmServo(DenseDepthLaw(params.law), camera, arm, rig.clock)
+        criteria = StopCriteria(
+            linear_velocity_m_s=params.converged_linear_m_s,
+            angular_velocity_rad_s=params.converged_angular_rad_s,
+            settle_steps=params.settle_steps,
+        )
+        monitor = ConvergenceMonitor(criteria)
+        reference_png = getattr(config, "__reference__", None)
+        reference = None
+        if reference_png is not None:
+            from hal.cameras.tum_format import read_depth_png
+
+            reference = DepthFrame(read_depth_png(Path(reference_png)), camera.intrinsics, 0.0, "reference")
+
+        def restart() -> None:
+            nonlocal monitor
+            monitor = ConvergenceMonitor(criteria)
+
+        def step(ref: Any) -> StepReport:
+            if ref is None:
+                arm.stop()
+                return StepReport(StepStatus.NO_REFERENCE.value)
+            out, _, _ = servo.step(ref)
+            v = out.twist.vector if out.twist is not None else np.zeros(6)
+            info = {"v": float(np.linalg.norm(v[:3])), "w": float(np.linalg.norm(v[3:]))}
+            info.update({k: float(x) for k, x in out.info.items() if isinstance(x, (int, float))})
+            return StepReport(out.status.value, float(out.error_norm), info, done=monitor.update(out))
+
+        session = next(
+            (v for k, v in rig.context.resources.items() if k.startswith("zenoh.session")), config.transport
+        )
+        stop = stop or threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        with ControllerService(
+            session, config.transport.namespace, config.controller.type, step,
+            reference=reference, on_start=restart, on_stop=arm.stop, period_s=1.0 / camera.rate_hz,
+            autostart=reference is not None, verifier=verifier_for(config.transport),
+        ) as service:
+            log.info("controller %s served under %s", config.controller.type, config.transport.namespace)
+            print(json.dumps({"controller": config.controller.type, "ready": True}), flush=True)
+            service.spin(stop)
+    finally:
+        rig.close()
+    return 0
 
 
 def apply_overrides(config: RigConfig, args: argparse.Namespace, source: str) -> RigConfig:

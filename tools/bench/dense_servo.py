@@ -12,7 +12,10 @@ alternate. Figures (milliseconds of wall time, this machine):
   (:mod:`controllers.dense_depth_reference`, np.linalg.pinv of the weighted N x 6 matrix) on the
   same maps, and ``speedup_320x240`` = reference / fast;
 * ``max_twist_rel_diff_320x240``: |v_fast - v_ref| / |v_ref| on those maps (the fast law must
-  reproduce the oracle).
+  reproduce the oracle);
+* ``median_ms_320x240_desired`` / ``median_ms_320x240_mean``: the same step with the interaction
+  matrix at the desired map (cached per reference: no gradient of the current map, no rows to
+  build) or at the mean map.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from controllers.dense_depth import DenseDepthLaw
+from controllers.dense_depth import DenseDepthLaw, DenseDepthParams
 from controllers.dense_depth_reference import reference_step
 from hal.kinematics import make_transform
 from hal.types import CameraIntrinsics, DepthFrame
@@ -73,37 +76,49 @@ def _frames(width: int, height: int, seed: int = 0) -> tuple[DepthFrame, list[De
     return reference, currents
 
 
-def _time(fn: Callable[[DepthFrame], object], frames: list[DepthFrame], reps: int) -> NDArray[np.float64]:
-    for f in frames:
-        fn(f)  # warm-up (caches, buffers)
+def _time(
+    fn: Callable[[DepthFrame], object], frames: list[DepthFrame], reps: int, warmup: bool = True
+) -> tuple[NDArray[np.float64], list[object]]:
+    """Wall time (ms) of ``reps`` calls cycling through ``frames``, and the last result per frame."""
+    if warmup:
+        for f in frames:
+            fn(f)  # caches, buffers
     out = np.empty(reps)
+    results: list[object] = [None] * len(frames)
     for i in range(reps):
         f = frames[i % len(frames)]
         t0 = time.perf_counter()
-        fn(f)
+        results[i % len(frames)] = fn(f)
         out[i] = time.perf_counter() - t0
-    return out * 1e3
+    return out * 1e3, results
 
 
 def run(quick: bool = False) -> dict[str, float]:
     """Figures of the module doc; ``quick`` uses few repetitions (about two seconds)."""
-    reps_small, reps_large, reps_ref = (40, 20, 3) if quick else (400, 200, 15)
+    reps_small, reps_large, reps_ref = (40, 20, 2) if quick else (400, 200, 10)
     result: dict[str, float] = {}
     for width, height, reps in ((320, 240, reps_small), (640, 480, reps_large)):
         reference, currents = _frames(width, height)
         law = DenseDepthLaw()
-        ms = _time(lambda f, law=law, reference=reference: law.step(f, reference), currents, reps)
+        ms, fast = _time(lambda f, law=law, reference=reference: law.step(f, reference), currents, reps)
         result[f"median_ms_{width}x{height}"] = float(np.median(ms))
         result[f"p95_ms_{width}x{height}"] = float(np.percentile(ms, 95))
         if width == 320:
-            ref_ms = _time(lambda f, law=law, reference=reference: reference_step(f, reference, law.params),
-                           currents, reps_ref)
+            ref_ms, slow = _time(
+                lambda f, law=law, reference=reference: reference_step(f, reference, law.params),
+                currents, reps_ref, warmup=False,
+            )
             result["reference_median_ms_320x240"] = float(np.median(ref_ms))
             result["speedup_320x240"] = float(np.median(ref_ms) / np.median(ms))
             diff = 0.0
-            for f in currents:
-                v = law.step(f, reference).twist.vector
-                v_ref = reference_step(f, reference, law.params).twist
+            for out, want in zip(fast, slow, strict=True):
+                v, v_ref = out.twist.vector, want.twist  # type: ignore[attr-defined]
                 diff = max(diff, float(np.linalg.norm(v - v_ref) / np.linalg.norm(v_ref)))
             result["max_twist_rel_diff_320x240"] = diff
+            for mode in ("desired", "mean"):  # the other choices of the interaction matrix
+                other = DenseDepthLaw(DenseDepthParams(interaction=mode))
+                ms_mode, _ = _time(
+                    lambda f, law=other, reference=reference: law.step(f, reference), currents, reps
+                )
+                result[f"median_ms_320x240_{mode}"] = float(np.median(ms_mode))
     return result
