@@ -515,12 +515,15 @@ class DHChain:
             )
         frames = self.link_transforms(q)
         p = frames[-1][:3, 3]
-        jac = np.zeros((6, self.dof))
-        for i in range(self.dof):
-            z = frames[i][:3, 2]
-            o = frames[i][:3, 3]
-            jac[:3, i] = np.cross(z, p - o)
-            jac[3:, i] = z
+        stacked = np.asarray(frames[: self.dof])  # (dof, 4, 4): base_T_0 ... base_T_{n-1}
+        z = stacked[:, :3, 2]
+        r = p - stacked[:, :3, 3]
+        jac = np.empty((6, self.dof))
+        # z x r written out: one vectorised cross product for all joints
+        jac[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
+        jac[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+        jac[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+        jac[3:] = z.T
         if frame == "flange":
             rot_t = frames[-1][:3, :3].T
             jac[:3] = rot_t @ jac[:3]

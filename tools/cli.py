@@ -6,6 +6,12 @@ Each sub-command lives in its own module of :mod:`tools.commands` and registers 
 
 from __future__ import annotations
 
+import os
+
+# Control processes run one law step at a time: multi-threaded BLAS on 6-column products only adds
+# thread hand-offs (3-10x slower steps on a loaded 2-core machine). Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import importlib
 import logging

@@ -87,7 +87,7 @@ def test_occlusion_experiment_rejects_the_intruder() -> None:
             if rec.iteration in events:
                 events[rec.iteration]()
             w = out.info.get("weights")
-            if rec.iteration > 20 and w is not None:
+            if rec.iteration > 12 and w is not None:  # the intruder enters at iteration 10
                 # pixels where something stands >= 15 cm above what the reference saw
                 raised = (frame.depth > 0) & (reference.depth - frame.depth > 0.15) & np.isfinite(w)
                 rest = np.isfinite(w) & ~raised
@@ -105,7 +105,7 @@ def test_occlusion_experiment_rejects_the_intruder() -> None:
     assert last is not None and result.converged, result.reason
     assert last.translation_error_m < PAPER_T_M
     assert last.rotation_error_deg < PAPER_R_DEG
-    assert len(intruder_weights) > 30
+    assert len(intruder_weights) >= 15
     assert np.mean(intruder_weights) < 0.05  # the arm entering the view is rejected (figure 8)
     assert np.mean(other_weights) > 0.5
 

@@ -73,14 +73,26 @@ class ExperimentParams(BaseModel):
 
 
 def default_law() -> DenseDepthParams:
-    """The experiment's law settings: the paper's lambda = 2.5 far from the goal, raised to 10 near
-    it (adaptive gain lambda(x) = 7.5 exp(-100 x) + 2.5, x the RMS depth error in m) so that the
-    weakly observed in-plane motions finish within the paper's ~300 iterations; and a 2 cm floor on
-    the Tukey scale. Without that floor the MAD of a mostly planar scene (table top, floor) is the
-    sensor noise, and Tukey rejects every pixel that carries information about the in-plane
-    motions; with it, residuals above c * 2 cm = 9.4 cm (occluders, table/floor jumps) still get
-    weight 0."""
-    return DenseDepthParams(tukey_min_scale=0.02, adaptive_gain={"a": 7.5, "b": 100.0, "c": 2.5})
+    """The experiment's law settings, chosen on the simulated tabletop (seeds 0-6 all converge):
+
+    - interaction matrix at the mean map (Z + Z*)/2: a wider basin than the current map (the
+      current map fell into a wrong minimum from some 10 cm / 15 deg starts);
+    - the paper's lambda = 2.5 far from the goal, raised to 10 near it (adaptive gain
+      lambda(x) = 7.5 exp(-100 x) + 2.5, x the RMS depth error in m) so that the weakly observed
+      in-plane motions finish within the paper's ~300 iterations;
+    - a 2 cm floor on the Tukey scale. Without it the MAD of a mostly planar scene (table top,
+      floor) is the sensor noise, and Tukey rejects every pixel that carries information about
+      the in-plane motions; with it, residuals above c * 2 cm = 9.4 cm (occluders, table/floor
+      jumps) still get weight 0;
+    - the law's own single-step convergence flag off: the loop's averaged stop rule decides.
+    """
+    return DenseDepthParams(
+        interaction="mean",
+        tukey_min_scale=0.02,
+        adaptive_gain={"a": 7.5, "b": 100.0, "c": 2.5},
+        converged_linear_speed=0.0,
+        converged_angular_speed=0.0,
+    )
 
 
 class DenseDepthAppParams(BaseModel):
