@@ -25,7 +25,7 @@ def plot_convergence(out: Path, result: RunResult) -> Path:
     recs = result.records
     it = np.arange(len(recs))
     fig, ax = new_figure(2, 3, 13, 7)
-    ax[0, 0].semilogy(it, [max(r.error_norm, 1e-12) for r in recs])
+    ax[0, 0].semilogy(it, [max(r.info.get("error_rms", r.error_norm), 1e-12) for r in recs])
     ax[0, 0].set_title("task error |D (Z - Z*)| / sqrt(N)  (m)")
     if recs and recs[0].translation_error_xyz_m:
         t = np.array([r.translation_error_xyz_m for r in recs]) * 1000

@@ -88,8 +88,8 @@ def test_occlusion_experiment_rejects_the_intruder() -> None:
                 events[rec.iteration]()
             w = out.info.get("weights")
             if rec.iteration > 12 and w is not None:  # the intruder enters at iteration 10
-                # pixels where something stands >= 15 cm above what the reference saw
-                raised = (frame.depth > 0) & (reference.depth - frame.depth > 0.15) & np.isfinite(w)
+                # pixels where something stands >= 10 cm above what the reference saw
+                raised = (frame.depth > 0) & (reference.depth - frame.depth > 0.10) & np.isfinite(w)
                 rest = np.isfinite(w) & ~raised
                 if raised.sum() > 20:
                     intruder_weights.append(float(np.mean(w[raised])))

@@ -181,8 +181,8 @@ class SimExperiment:
         names = [n for n in ("bear", "blue_cylinder", "ball") if n in scene.objects]
         table = np.asarray(scene.info["table_center"], dtype=float)
 
-        def enter() -> None:  # a 30 cm tall box (someone's arm) enters the view and stays
-            where = _pose(table + np.array([0.05, 0.12, 0.15]))
+        def enter() -> None:  # a 15 cm tall box enters the view (within the Kinect's range) and stays
+            where = _pose(table + np.array([0.05, 0.12, 0.075]))
             scene.add_object("intruder", _box_part(), where, "red_plastic")
 
         def remove(name: str) -> Any:
@@ -206,7 +206,7 @@ class SimExperiment:
 def _box_part() -> Any:
     from sim_backends.scenes import Box
 
-    return Box((0.05, 0.05, 0.15))  # half extents (m)
+    return Box((0.05, 0.05, 0.075))  # half extents (m)
 
 
 def _pose(xyz: np.ndarray) -> np.ndarray:
