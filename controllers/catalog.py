@@ -6,6 +6,6 @@ An app has ``roles`` (role -> device kind), ``Params`` (pydantic), ``add_argumen
 
 CONTROLLERS: dict[str, str] = {
     "dense_depth": "tools.apps.dense_depth:DenseDepthApp",
-    "ibvs_points": "controllers.ibvs_app:IbvsApp",
-    "pbvs_tracking": "controllers.pbvs_app:PbvsTrackingApp",
+    "ibvs_points": "tools.apps.ibvs_points:IbvsApp",
+    "pbvs_tracking": "tools.apps.pbvs_tracking:PbvsTrackingApp",
 }

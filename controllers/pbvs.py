@@ -44,7 +44,7 @@ P' = c(q)_T_c(q_f) P, so the acquisition and detection time does not delay the l
 
 Both laws are pure: ``step(frame, reference) -> LawOutput`` (``joint_velocity`` = rates of the
 mount's joints; for the pan-tilt (pan_rate, tilt_rate)). No sphere -> ``NO_FEATURES`` and zero
-rates; any search motion is the application's business (controllers/pbvs_app.py).
+rates; any search motion is the application's business (tools/apps/pbvs_tracking.py).
 """
 
 from __future__ import annotations

@@ -20,11 +20,11 @@ import yaml
 pytest.importorskip("pybullet")
 
 from controllers.base import StepStatus
-from controllers.ibvs_app import IbvsApp, IbvsParams, compare, run_experiment
 from controllers.ibvs_scenario import IbvsScenario
 from hal.config import RigConfig, parse_rig
 from hal.registry import controllers
 from hal.rig import Rig
+from tools.apps.ibvs_points import IbvsApp, IbvsParams, compare, run_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 RIG_SIM = ROOT / "configs" / "pa10_kinect_ibvs_sim.yaml"
@@ -235,7 +235,7 @@ def test_command_line_options_and_parameters() -> None:
 
 
 def test_path_metrics() -> None:
-    from controllers.ibvs_app import max_deviation_from_chord_m, path_deviation_px, path_length_m
+    from tools.apps.ibvs_points import max_deviation_from_chord_m, path_deviation_px, path_length_m
 
     t = np.linspace(0.0, 1.0, 11)
     straight = np.stack([np.column_stack((10 * t, 20 * t))] * 2, axis=1)  # (T, 2 features, 2)

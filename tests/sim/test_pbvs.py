@@ -20,11 +20,11 @@ import yaml
 
 pytest.importorskip("pybullet")
 
-from controllers.pbvs_app import PbvsTrackingApp, serve_simulated_modules, with_moving_sphere
 from controllers.sphere_detection import SphereDetector
 from hal.config import RigConfig, parse_rig
 from hal.registry import backends, controllers
 from hal.rig import Rig, build_rig
+from tools.apps.pbvs_tracking import PbvsTrackingApp, serve_simulated_modules, with_moving_sphere
 
 ROOT = Path(__file__).resolve().parents[2]
 RIG_SIM = ROOT / "configs" / "pantilt_tof_tracking_sim.yaml"

@@ -12,7 +12,6 @@ from pydantic import BaseModel, ConfigDict
 
 from controllers.base import StepStatus
 from controllers.pbvs import JacobianPbvsLaw, PanTiltPbvsLaw, PbvsParams, PbvsReference, angular_errors
-from controllers.pbvs_app import PbvsTrackingApp, write_outputs
 from controllers.sphere_detection import SphereDetection
 from hal.clock import SimClock
 from hal.config import parse_rig
@@ -23,6 +22,7 @@ from hal.rig import build_rig
 from hal.robot_models import PanTiltMount, pan_tilt_unit, wam4_pantilt
 from hal.safety import JointLimits
 from hal.types import CameraIntrinsics, DepthFrame, JointState
+from tools.apps.pbvs_tracking import PbvsTrackingApp, write_outputs
 from tools.bench.pbvs import sphere_at_angles, synthetic_tof_frame
 
 R = 0.05
@@ -287,7 +287,7 @@ class AnalyticToFCamera(DepthCamera):
 
 backends.register("test.kinematic_pantilt", KinematicPanTilt)
 backends.register("test.analytic_tof", AnalyticToFCamera)
-controllers.register("pbvs_tracking", "controllers.pbvs_app:PbvsTrackingApp")
+controllers.register("pbvs_tracking", "tools.apps.pbvs_tracking:PbvsTrackingApp")
 
 
 def _fake_rig(camera_params, controller_params=None):
