@@ -14,7 +14,11 @@ clock: {type: sim}
 simulation:
   scene: marks
   seed: 0
-  options: {board_x: 0.4, mark_radius: 0.025}
+  options:
+    board_x: 0.4
+    mark_radius: 0.025
+    # the mark centres that reproduce the paper's pixels (controllers/ibvs_scenario.py paper_scenario)
+    centres: [[0.5105, 0.0874], [0.5008, -0.0988], [0.3000, 0.0988], [0.2887, -0.0874]]
 devices:
   pa10_sim:
     kind: arm

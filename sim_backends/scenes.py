@@ -476,6 +476,13 @@ class MarksOptions(_Options):
     camera_distance: float = Field(
         0.9, ge=0.8, le=2.0, description="desired camera height above the board (m)"
     )
+    centres: list[tuple[float, float]] | None = Field(
+        None,
+        min_length=4,
+        max_length=4,
+        description="world (x, y) of the four mark centres on the board top (m); default: the "
+        "corners of the jittered square",
+    )
 
 
 class CorridorOptions(_Options):
@@ -811,7 +818,11 @@ def build_marks(client: int, rng: np.random.Generator, options: MarksOptions) ->
     centres = []
     for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
         dx, dy = _jit(rng, 0.005)
-        c = np.array([bx + sx * half + dx, sy * half + dy, bz + 0.001])
+        if options.centres is not None:
+            x, y = options.centres[i]
+            c = np.array([x, y, bz + 0.001])
+        else:
+            c = np.array([bx + sx * half + dx, sy * half + dy, bz + 0.001])
         centres.append(c)
         scene.add_object(f"mark{i}", Cylinder(options.mark_radius, 0.002), pose(c), "black_ink")
     scene.add_object("board", Box((0.35, 0.35, bz / 2)), pose((bx, 0.0, bz / 2)), "white_paper")
