@@ -69,6 +69,35 @@ def message_from_frame(frame: CanFrame) -> Any:
     return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False)
 
 
+
+def send_frames(device: Any, bus: Any, frames: list[CanFrame]) -> None:
+    """Send frames on ``bus``; failures are counted on ``device`` (``send_errors``), never raised."""
+    for frame in frames:
+        try:
+            bus.send(message_from_frame(frame))
+            device.count("frames_out")
+        except Exception as exc:
+            device.count("send_errors")
+            log.debug("%s: send failed: %s", device.name, exc)
+
+
+def receive_frame(device: Any, bus: Any, timeout: float) -> CanFrame | None:
+    """The next frame from ``bus`` or None; errors and malformed frames are counted and dropped."""
+    try:
+        msg = bus.recv(timeout=timeout)
+    except Exception as exc:
+        device.count("recv_errors")
+        log.debug("%s: recv failed: %s", device.name, exc)
+        return None
+    if msg is None:
+        return None
+    try:
+        return frame_from_message(msg, device.name)
+    except ProtocolError:
+        device.count("bad_frames")
+        return None
+
+
 def open_bus(interface: str, channel: str, bitrate: int | None = None, device: str = "can") -> Any:
     """Open a python-can bus; a missing library or channel is a typed error naming the fix."""
     try:

@@ -39,9 +39,9 @@ from hal.drivers import powercube_protocol as pc
 from hal.drivers.can_common import (
     CanFrame,
     IOLoop,
-    frame_from_message,
-    message_from_frame,
     open_bus,
+    receive_frame,
+    send_frames,
     shutdown_bus,
 )
 from hal.errors import DeviceError, DeviceTimeout, ProtocolError
@@ -359,28 +359,10 @@ class PowerCubePanTilt(PanTilt):
         self.fail(error)
 
     def _send(self, frames: list[CanFrame]) -> None:
-        for frame in frames:
-            try:
-                self._bus.send(message_from_frame(frame))
-                self.count("frames_out")
-            except Exception as exc:
-                self.count("send_errors")
-                log.debug("%s: send failed: %s", self.name, exc)
+        send_frames(self, self._bus, frames)
 
     def _receive(self, timeout: float) -> CanFrame | None:
-        try:
-            msg = self._bus.recv(timeout=timeout)
-        except Exception as exc:
-            self.count("recv_errors")
-            log.debug("%s: recv failed: %s", self.name, exc)
-            return None
-        if msg is None:
-            return None
-        try:
-            return frame_from_message(msg, self.name)
-        except ProtocolError:
-            self.count("bad_frames")
-            return None
+        return receive_frame(self, self._bus, timeout)
 
     def handle_frame(self, frame: CanFrame) -> None:
         """Take one received frame into the driver state; malformed ones are counted and dropped."""
