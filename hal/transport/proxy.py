@@ -494,6 +494,14 @@ class _JointStateMixin(_MotionMixin):
         self._js_value = (count, value)
         return value
 
+    # the joint-commanded devices' backend hooks (Arm, PanTilt)
+    def _read_joint_state(self) -> JointState:
+        return self._latest_joint_state()
+
+    def _write_joint_velocity(self, qd: FloatArray) -> None:
+        self.link.check()
+        self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
+
 
 def _joint_limits(info: dict[str, Any], name: str) -> JointLimits:
     try:
@@ -530,12 +538,6 @@ class RemoteArm(_JointStateMixin, Arm):
         link, info = _link_for(name, params, ctx, cls.kind)
         return cls(name, link, info, ctx.clock)
 
-    def _read_joint_state(self) -> JointState:
-        return self._latest_joint_state()
-
-    def _write_joint_velocity(self, qd: FloatArray) -> None:
-        self.link.check()
-        self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
 
     def _write_stop(self) -> None:
         self._send_stop()
@@ -558,12 +560,6 @@ class RemotePanTilt(_JointStateMixin, PanTilt):
         link, info = _link_for(name, params, ctx, cls.kind)
         return cls(name, link, info, ctx.clock)
 
-    def _read_joint_state(self) -> JointState:
-        return self._latest_joint_state()
-
-    def _write_joint_velocity(self, qd: FloatArray) -> None:
-        self.link.check()
-        self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
 
     def _write_position(self, target: FloatArray, speed: FloatArray) -> None:
         self.link.check()
