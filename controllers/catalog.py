@@ -8,4 +8,5 @@ CONTROLLERS: dict[str, str] = {
     "dense_depth": "tools.apps.dense_depth:DenseDepthApp",
     "ibvs_points": "tools.apps.ibvs_points:IbvsApp",
     "pbvs_tracking": "tools.apps.pbvs_tracking:PbvsTrackingApp",
+    "two_phase": "tools.apps.two_phase:TwoPhaseApp",
 }

@@ -211,14 +211,14 @@ class FeaturePbvsLaw:
 
     def __init__(self, params: FeaturePbvsParams | None = None) -> None:
         self.params = params or FeaturePbvsParams()
-        self._ref_key: int | None = None
+        self._ref_frame: DepthFrame | None = None
         self._ref: ViewFeatures | None = None
 
     def reference_features(self, reference: DepthFrame) -> ViewFeatures:
-        key = id(reference)
-        if self._ref is None or key != self._ref_key:
+        """The reference's features, extracted once per reference frame object."""
+        if self._ref is None or reference is not self._ref_frame:
             self._ref = extract_features(reference, self.params)
-            self._ref_key = key
+            self._ref_frame = reference
         return self._ref
 
     def estimate(self, measurement: DepthFrame, reference: DepthFrame) -> FeaturePose:

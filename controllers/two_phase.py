@@ -12,7 +12,8 @@ feature phase only if the feature error grows above ``back_translation_m`` or
 ``back_rotation_deg`` (both larger than the switch thresholds) for ``switch_steps`` steps. In the
 dense phase the feature pose is still estimated every step (for that test) unless
 ``monitor_in_dense`` is off. ``info["phase"]`` is "feature" or "dense" (the phase whose twist
-was returned) and ``info["phase_dense"]`` 0/1; ``switch_count`` counts the switches so far.
+was returned) and ``info["phase_dense"]`` 0/1; ``switch_count`` counts the switches so far;
+a new reference frame restarts in the feature phase.
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ class TwoPhaseParams(BaseModel):
 
     @model_validator(mode="after")
     def _hysteresis(self) -> TwoPhaseParams:
-        if self.back_translation_m <= self.switch_translation_m or self.back_rotation_deg <= self.switch_rotation_deg:
+        if (
+            self.back_translation_m <= self.switch_translation_m
+            or self.back_rotation_deg <= self.switch_rotation_deg
+        ):
             raise ValueError("the back-switch thresholds must exceed the switch thresholds (hysteresis)")
         return self
 
@@ -65,6 +69,7 @@ class TwoPhaseLaw:
         self.phase: Phase = "feature"
         self.switch_count = 0
         self._streak = 0
+        self._reference: DepthFrame | None = None
 
     def reset(self) -> None:
         """Back to the feature phase (a new run or a new reference)."""
@@ -72,13 +77,18 @@ class TwoPhaseLaw:
 
     def _near(self, pose: FeaturePose) -> bool:
         p = self.params
-        return pose.translation_error_m < p.switch_translation_m and pose.rotation_error_deg < p.switch_rotation_deg
+        return (
+            pose.translation_error_m < p.switch_translation_m
+            and pose.rotation_error_deg < p.switch_rotation_deg
+        )
 
     def _far(self, pose: FeaturePose) -> bool:
         p = self.params
         if pose.matrix is None:  # no feature estimate: no evidence of a large error, stay dense
             return False
-        return pose.translation_error_m > p.back_translation_m or pose.rotation_error_deg > p.back_rotation_deg
+        return (
+            pose.translation_error_m > p.back_translation_m or pose.rotation_error_deg > p.back_rotation_deg
+        )
 
     def _update_phase(self, pose: FeaturePose) -> None:
         cond = self._near(pose) if self.phase == "feature" else self._far(pose)
@@ -87,12 +97,19 @@ class TwoPhaseLaw:
             self.phase = "dense" if self.phase == "feature" else "feature"
             self.switch_count += 1
             self._streak = 0
-            log.info("two-phase law: switched to the %s phase (|t| %.4f m, %.2f deg)",
-                     self.phase, pose.translation_error_m, pose.rotation_error_deg)
+            log.info(
+                "two-phase law: switched to the %s phase (|t| %.4f m, %.2f deg)",
+                self.phase,
+                pose.translation_error_m,
+                pose.rotation_error_deg,
+            )
 
     def step(self, measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput:
         if reference is None:
             return LawOutput.hold(StepStatus.NO_REFERENCE, phase=self.phase)
+        if reference is not self._reference:  # a new target: start again with the feature phase
+            self.reset()
+            self._reference = reference
         info_f: dict[str, object] = {}
         if self.phase == "feature":
             out_f = self.feature.step(measurement, reference)

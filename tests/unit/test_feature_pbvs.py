@@ -1,0 +1,139 @@
+"""Feature PBVS (phase one of Hojaij 2013): synthetic colour + depth views of a textured plane.
+
+The plane z = 1 m (slightly tilted) of the desired camera carries a random blob texture; a view
+from a camera at a known c*_T_c is ray-cast exactly (colour by texture lookup, depth = ray
+parameter), so the pose recovered from ORB matches + depth + RANSAC rigid fit can be compared
+with the truth.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from controllers.base import StepStatus
+from controllers.feature_pbvs import FeaturePbvsLaw, FeaturePbvsParams, rigid_fit
+from controllers.two_phase import TwoPhaseLaw, TwoPhaseParams
+from hal.kinematics import make_transform, so3_log
+from hal.types import CameraIntrinsics, DepthFrame
+
+K = CameraIntrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)
+NORMAL = np.array([0.1, -0.05, 1.0]) / np.linalg.norm([0.1, -0.05, 1.0])
+OFFSET = 1.0  # plane n . X = OFFSET in the desired camera frame
+TEX_M = 2.0  # texture side (m), centred on the optical axis
+TEX_PX = 1024
+
+
+def _texture(seed: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (TEX_PX, TEX_PX)).astype(np.float32), (0, 0), 3.0)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    for _ in range(300):
+        c = tuple(int(x) for x in rng.integers(0, TEX_PX, 2))
+        cv2.circle(img, c, int(rng.integers(4, 20)), float(rng.uniform(0, 255)), -1)
+    return img.astype(np.uint8)
+
+
+TEXTURE = _texture()
+
+
+def render(goal_T_cam: np.ndarray, depth_ok: bool = True) -> DepthFrame:
+    """Exact colour and depth of the textured plane seen from c*_T_c = ``goal_T_cam``."""
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, dtype=float)], axis=-1)
+    r, o = goal_T_cam[:3, :3], goal_T_cam[:3, 3]
+    dg = d @ r.T
+    s = (OFFSET - NORMAL @ o) / (dg @ NORMAL)
+    pts = o + s[..., None] * dg
+    mx = ((pts[..., 0] / TEX_M + 0.5) * TEX_PX).astype(np.float32)
+    my = ((pts[..., 1] / TEX_M + 0.5) * TEX_PX).astype(np.float32)
+    gray = cv2.remap(TEXTURE, mx, my, cv2.INTER_LINEAR)
+    color = np.repeat(gray[..., None], 3, axis=2)
+    depth = s.astype(np.float32) if depth_ok else np.zeros_like(s, dtype=np.float32)
+    return DepthFrame(depth, K, 0.0, "camera", color=color)
+
+
+def pose_errors(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(a) @ b
+    return float(np.linalg.norm(d[:3, 3])), math.degrees(float(np.linalg.norm(so3_log(d[:3, :3]))))
+
+
+def test_rigid_fit_recovers_exact_transform() -> None:
+    rng = np.random.default_rng(0)
+    truth = make_transform([0.1, -0.2, 0.05], np.radians([10.0, -5.0, 20.0]))
+    src = rng.normal(size=(20, 3))
+    dst = src @ truth[:3, :3].T + truth[:3, 3]
+    t_err, r_err = pose_errors(truth, rigid_fit(src, dst))
+    assert t_err < 1e-9 and r_err < 1e-7
+
+
+@pytest.mark.parametrize(
+    ("xyz", "rpy_deg"),
+    [((0.08, -0.05, -0.12), (6.0, -8.0, 10.0)), ((-0.15, 0.10, -0.20), (-10.0, 12.0, -20.0))],
+)
+def test_pose_recovered_from_textured_plane(xyz: tuple[float, ...], rpy_deg: tuple[float, ...]) -> None:
+    truth = make_transform(xyz, np.radians(rpy_deg))
+    law = FeaturePbvsLaw()
+    reference, current = render(np.eye(4)), render(truth)
+    pose = law.estimate(current, reference)
+    assert pose.matrix is not None and pose.inliers >= 30, pose
+    t_err, r_err = pose_errors(truth, pose.matrix)
+    assert t_err < 0.005, t_err  # 5 mm for a 12-25 cm, 15-26 deg displacement
+    assert r_err < 0.5, r_err
+    out = law.step(current, reference)
+    assert out.status == StepStatus.OK
+    # PBVS: v = -lambda R^T t, w = -lambda theta u (the gain is 1 by default)
+    r, t = truth[:3, :3], truth[:3, 3]
+    np.testing.assert_allclose(out.twist.vector[:3], -(r.T @ t), atol=0.006)
+    np.testing.assert_allclose(out.twist.vector[3:], -so3_log(r), atol=0.01)
+    assert out.info["feature_t_m"] == pytest.approx(np.linalg.norm(t), abs=0.005)
+
+
+def test_identical_views_give_zero_twist() -> None:
+    frame = render(np.eye(4))
+    out = FeaturePbvsLaw().step(frame, frame)
+    assert out.status == StepStatus.OK
+    assert np.linalg.norm(out.twist.vector) < 1e-6
+
+
+def test_too_few_features_holds_still() -> None:
+    reference = render(np.eye(4))
+    flat = DepthFrame(reference.depth, K, 0.0, "camera", color=np.full((K.height, K.width, 3), 128, np.uint8))
+    out = FeaturePbvsLaw().step(flat, reference)
+    assert out.status == StepStatus.NO_FEATURES and not out.moving
+    assert np.all(out.twist.vector == 0)
+    # texture but no depth anywhere: no 3D points
+    out = FeaturePbvsLaw().step(render(np.eye(4), depth_ok=False), reference)
+    assert out.status == StepStatus.NO_FEATURES
+    # no colour image at all
+    bare = DepthFrame(reference.depth, K, 0.0, "camera")
+    assert FeaturePbvsLaw().step(bare, reference).status == StepStatus.NO_FEATURES
+    # a high match threshold is not met either
+    strict = FeaturePbvsLaw(FeaturePbvsParams(min_matches=5000))
+    shifted = render(make_transform([0.05, 0, 0], [0, 0, 0]))
+    assert strict.step(shifted, reference).status == StepStatus.NO_FEATURES
+
+
+def test_two_phase_switches_with_hysteresis() -> None:
+    reference = render(np.eye(4))
+    far, near = (
+        render(make_transform([0.15, 0.0, -0.1], np.radians([0, 8, 0]))),
+        render(make_transform([0.003, 0.0, 0.0], [0, 0, 0])),
+    )
+    law = TwoPhaseLaw(TwoPhaseParams(switch_steps=2))
+    assert law.step(far, reference).info["phase"] == "feature"
+    assert law.step(near, reference).info["phase"] == "feature"  # one step near: not yet
+    out = law.step(near, reference)
+    assert out.info["phase"] == "dense" and out.info["switch_count"] == 1
+    assert law.step(far, reference).info["phase"] == "dense"  # hysteresis: one far step is not enough
+    assert law.step(far, reference).info["phase"] == "feature"
+    assert law.switch_count == 2
+    law.step(near, reference), law.step(near, reference)
+    assert law.phase == "dense"
+    fresh = render(np.eye(4))  # a new reference frame: back to the feature phase
+    assert law.step(near, fresh).info["phase"] == "feature" and law.switch_count == 0
+    with pytest.raises(ValueError, match="hysteresis"):
+        TwoPhaseParams(switch_translation_m=0.1, back_translation_m=0.05)
