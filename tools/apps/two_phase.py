@@ -197,10 +197,11 @@ def run_experiment(
     summary.update(_phase_summary(result, phases, dense_only))
     out.mkdir(parents=True, exist_ok=True)
     dense_report.write_result(out, summary, result)
+    dense_report.plot_convergence(out, result)
     if progress:
         print(format_summary(summary))
         print(f"  switch to the dense phase at iteration {summary['switch_iteration']}")
-        print(f"outputs in {out}/ (result.json, steps.json)")
+        print(f"outputs in {out}/ (result.json, steps.json, convergence.png)")
     return summary
 
 
