@@ -43,14 +43,16 @@ class DvgResult:
 
     ``c_prev_R_c``: rotation since the last OK frame; ``c0_R_c``: attitude w.r.t. the first OK
     frame; ``support``: normals voting for the Manhattan axes; ``spread_deg``: mean RMS angle of the
-    voters to their axes; ``sigma_rad``: a 1-sigma angle uncertainty, spread / sqrt(support) floored.
+    voters to their axes; ``sigma_rad``: a 1-sigma angle uncertainty, 10 spread / sqrt(support)
+    (neighbouring normals share pixels and sensor errors, so they are far from independent: the
+    factor 10 is a heuristic inflation), floored at ``sigma_floor_deg``.
     """
 
     status: DvgStatus
     timestamp: float
-    c_R_m: FloatArray | None = None
-    c_prev_R_c: FloatArray | None = None
-    c0_R_c: FloatArray | None = None
+    c_R_m: FloatArray | None = None  # noqa: N815 - a_T_b naming
+    c_prev_R_c: FloatArray | None = None  # noqa: N815 - a_T_b naming
+    c0_R_c: FloatArray | None = None  # noqa: N815 - a_T_b naming
     support: int = 0
     spread_deg: float = math.nan
     sigma_rad: float = math.inf
@@ -85,9 +87,9 @@ class DepthVisualGyroscope:
 
     def __init__(
         self,
-        b_R_c: FloatArray | None = None,  # noqa: N803
+        b_R_c: FloatArray | None = None,
         radius: int = 2,
-        max_jump: float = 0.05,
+        max_jump: float = 0.15,
         step: int = 1,
         inlier_deg: float = 12.0,
         min_support: int = 30,
@@ -104,7 +106,7 @@ class DepthVisualGyroscope:
         self.c0_R_m = None
         self.last_c_R_m = None
 
-    def predicted_c_R_m(self, c0_R_c: FloatArray) -> FloatArray | None:  # noqa: N802, N803
+    def predicted_c_R_m(self, c0_R_c: FloatArray) -> FloatArray | None:  # noqa: N802
         """c_R_m predicted from an attitude c0_R_c (e.g. integrated gyro): (c0_R_c)^T c0_R_m."""
         return None if self.c0_R_m is None else c0_R_c.T @ self.c0_R_m
 
@@ -113,7 +115,7 @@ class DepthVisualGyroscope:
         return self.b_R_c.T @ rot_z(yaw) @ self.b_R_c
 
     def update_normals(
-        self, normals: FloatArray, timestamp: float = 0.0, hint_c0_R_c: FloatArray | None = None  # noqa: N803
+        self, normals: FloatArray, timestamp: float = 0.0, hint_c0_R_c: FloatArray | None = None
     ) -> DvgResult:
         """One measurement from normals (camera frame); ``hint_c0_R_c`` predicts the attitude."""
         reference = self.last_c_R_m
@@ -144,7 +146,7 @@ class DepthVisualGyroscope:
             manhattan=mf,
         )
 
-    def update(self, frame: DepthFrame, hint_c0_R_c: FloatArray | None = None) -> DvgResult:  # noqa: N803
+    def update(self, frame: DepthFrame, hint_c0_R_c: FloatArray | None = None) -> DvgResult:
         """One measurement from a depth frame."""
         normals, _ = depth_normals(frame.depth, frame.intrinsics, self.radius, self.max_jump, self.step)
         return self.update_normals(normals, frame.timestamp, hint_c0_R_c)
@@ -153,5 +155,5 @@ class DepthVisualGyroscope:
         """Yaw (rad) of the base w.r.t. its pose at the first OK frame, or None."""
         if result.c0_R_c is None:
             return None
-        b0_R_b = self.b_R_c @ result.c0_R_c @ self.b_R_c.T  # noqa: N806
+        b0_R_b = self.b_R_c @ result.c0_R_c @ self.b_R_c.T
         return yaw_of(b0_R_b)

@@ -46,7 +46,7 @@ def depth_normals(
     depth: NDArray[np.floating],
     intrinsics: CameraIntrinsics,
     radius: int = 2,
-    max_jump: float = 0.05,
+    max_jump: float = 0.15,
     step: int = 1,
 ) -> tuple[FloatArray, FloatArray]:
     """Unit normals (N, 3) and their points (N, 3) from neighbour differences (module doc, step 2).
@@ -84,7 +84,7 @@ def depth_normals(
     return n, p
 
 
-def frame_normals(frame: DepthFrame, radius: int = 2, max_jump: float = 0.05, step: int = 1) -> FloatArray:
+def frame_normals(frame: DepthFrame, radius: int = 2, max_jump: float = 0.15, step: int = 1) -> FloatArray:
     """Normals of a :class:`DepthFrame` (see :func:`depth_normals`)."""
     return depth_normals(frame.depth, frame.intrinsics, radius, max_jump, step)[0]
 
@@ -98,7 +98,7 @@ class ManhattanFrame:
     ``axes_seen``: axes with at least the minimum support; ``n_normals``: normals used.
     """
 
-    c_R_m: FloatArray | None
+    c_R_m: FloatArray | None  # noqa: N815 - a_T_b naming
     support: tuple[int, int, int]
     spread_deg: tuple[float, float, float]
     axes_seen: int
@@ -124,7 +124,7 @@ def _signed_permutations() -> list[FloatArray]:
 SIGNED_PERMUTATIONS = _signed_permutations()
 
 
-def disambiguate(c_R_m: FloatArray, reference: FloatArray | None) -> FloatArray:  # noqa: N803
+def disambiguate(c_R_m: FloatArray, reference: FloatArray | None) -> FloatArray:
     """The signed permutation of the axes of c_R_m closest to ``reference`` (identity if None)."""
     ref = np.eye(3) if reference is None else reference
     best = max(SIGNED_PERMUTATIONS, key=lambda q: float(np.trace(ref.T @ c_R_m @ q)))
@@ -152,7 +152,7 @@ def _densest(normals: FloatArray, cos_window: float, rng: np.random.Generator, n
 
 
 def procrustes_axes(
-    normals: FloatArray, c_R_m: FloatArray, inlier_deg: float, iters: int = 3  # noqa: N803
+    normals: FloatArray, c_R_m: FloatArray, inlier_deg: float, iters: int = 3
 ) -> tuple[FloatArray, NDArray[np.int64], FloatArray]:
     """Refine c_R_m (module doc, step 4); returns (c_R_m, labels (-1 = outlier), signed cosines)."""
     cos_in = math.cos(math.radians(inlier_deg))
@@ -187,8 +187,9 @@ def manhattan_frame(
 ) -> ManhattanFrame:
     """Dominant orthogonal directions of ``normals`` (module doc, steps 3-5).
 
-    ``previous``: last (or predicted) c_R_m; the search starts from it when given (tracking) and the
-    result is disambiguated against it. An axis is seen when it has at least
+    ``previous``: last (or predicted) c_R_m; the axes found by the (global) search are put in the
+    signed permutation closest to it (so they keep their identity while the camera turns < 45 deg
+    between estimates). An axis is seen when it has at least
     max(min_support, min_fraction N) voters; fewer than 2 seen axes gives ``c_R_m = None``.
     """
     normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
@@ -197,28 +198,25 @@ def manhattan_frame(
     if n < 3:
         return empty
     cos_w = math.cos(math.radians(inlier_deg))
-    if previous is not None:
-        start = previous
-    else:
-        rng = np.random.default_rng(seed)
-        a1 = _densest(normals, cos_w, rng, n_seeds)
-        rest = normals[np.abs(normals @ a1) < math.sin(math.radians(inlier_deg))]
-        if len(rest) >= 3:
-            a2 = _densest(rest, cos_w, rng, n_seeds)
-            a2 = a2 - (a2 @ a1) * a1
-            a2 /= np.linalg.norm(a2)
-        else:  # only one family: any orthogonal completion
-            a2 = np.cross(a1, [1.0, 0.0, 0.0] if abs(a1[0]) < 0.9 else [0.0, 1.0, 0.0])
-            a2 /= np.linalg.norm(a2)
-        start = np.column_stack([a1, a2, np.cross(a1, a2)])
-    r, labels, dots = procrustes_axes(normals, start, inlier_deg)
+    rng = np.random.default_rng(seed)
+    a1 = _densest(normals, cos_w, rng, n_seeds)
+    rest = normals[np.abs(normals @ a1) < math.sin(math.radians(inlier_deg))]
+    if len(rest) >= 3:
+        a2 = _densest(rest, cos_w, rng, n_seeds)
+        a2 = a2 - (a2 @ a1) * a1
+        a2 /= np.linalg.norm(a2)
+    else:  # only one family: any orthogonal completion
+        a2 = np.cross(a1, [1.0, 0.0, 0.0] if abs(a1[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a2 /= np.linalg.norm(a2)
+    start = np.column_stack([a1, a2, np.cross(a1, a2)])
+    r, labels, _ = procrustes_axes(normals, start, inlier_deg)
     r = disambiguate(r, previous)
     # relabel after the permutation
     d = normals @ r
     k = np.argmax(np.abs(d), axis=1)
     dk = np.abs(d[np.arange(n), k])
     labels = np.where(labels >= 0, k, -1)
-    need = max(min_support, int(math.ceil(min_fraction * n)))
+    need = max(min_support, math.ceil(min_fraction * n))
     support = tuple(int((labels == i).sum()) for i in range(3))
     spread = tuple(
         float(np.degrees(np.sqrt(np.mean(np.arccos(np.clip(dk[labels == i], -1, 1)) ** 2))))
