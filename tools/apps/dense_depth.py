@@ -109,6 +109,19 @@ class DenseDepthAppParams(BaseModel):
     experiment: ExperimentParams = Field(default_factory=ExperimentParams)
 
 
+def stop_criteria(params: Any, min_iterations: int = 0) -> StopCriteria:
+    """The loop's stop rule from an app's params (max_iterations, time_budget_s, converged_*,
+    settle_steps), shared by the dense, two-phase and service runs."""
+    return StopCriteria(
+        max_iterations=params.max_iterations,
+        time_budget_s=params.time_budget_s,
+        linear_velocity_m_s=params.converged_linear_m_s,
+        angular_velocity_rad_s=params.converged_angular_rad_s,
+        settle_steps=params.settle_steps,
+        min_iterations=min_iterations,
+    )
+
+
 def random_displacement(
     rng: np.random.Generator, exp: ExperimentParams, fixation_depth_m: float = 1.0
 ) -> np.ndarray:
@@ -264,11 +277,7 @@ def serve_controller(config: RigConfig, source: str, stop: threading.Event | Non
         arm = rig[config.controller.devices["arm"]]
         assert isinstance(camera, DepthCamera) and isinstance(arm, Arm)
         servo = CameraArmServo(DenseDepthLaw(params.law), camera, arm, rig.clock)
-        criteria = StopCriteria(
-            linear_velocity_m_s=params.converged_linear_m_s,
-            angular_velocity_rad_s=params.converged_angular_rad_s,
-            settle_steps=params.settle_steps,
-        )
+        criteria = stop_criteria(params)
         monitor = ConvergenceMonitor(criteria)
         reference_png = getattr(config, "__reference__", None)
         reference = None
@@ -387,14 +396,7 @@ def run_experiment(config: RigConfig, source: str, out: Path, progress: bool = T
                     flush=True,
                 )
 
-        criteria = StopCriteria(
-            max_iterations=params.max_iterations,
-            time_budget_s=params.time_budget_s,
-            linear_velocity_m_s=params.converged_linear_m_s,
-            angular_velocity_rad_s=params.converged_angular_rad_s,
-            settle_steps=params.settle_steps,
-            min_iterations=max(events, default=0) + params.settle_steps,
-        )
+        criteria = stop_criteria(params, min_iterations=max(events, default=0) + params.settle_steps)
         servo = CameraArmServo(
             law, camera, arm, rig.clock, criteria=criteria,
             pose_error=experiment.goal_T_camera if experiment else None, on_step=on_step,

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controllers.base import LawOutput
 from controllers.dense_depth import DenseDepthLaw
-from controllers.runner import CameraArmServo, RunResult, StepRecord, StopCriteria
+from controllers.runner import CameraArmServo, RunResult, StepRecord
 from controllers.two_phase import TwoPhaseLaw, TwoPhaseParams
 from hal.config import RigConfig, load_rig
 from hal.errors import ConfigError
@@ -43,6 +43,7 @@ from tools.apps.dense_depth import (
     default_law,
     format_summary,
     random_displacement,
+    stop_criteria,
     summarise,
 )
 
@@ -176,13 +177,7 @@ def run_experiment(
                     flush=True,
                 )
 
-        criteria = StopCriteria(
-            max_iterations=params.max_iterations,
-            time_budget_s=params.time_budget_s,
-            linear_velocity_m_s=params.converged_linear_m_s,
-            angular_velocity_rad_s=params.converged_angular_rad_s,
-            settle_steps=params.settle_steps,
-        )
+        criteria = stop_criteria(params)
         servo = CameraArmServo(
             law,
             camera,
