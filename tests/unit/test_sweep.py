@@ -17,7 +17,8 @@ def fake_run(seed: int) -> dict[str, Any]:
         raise DepthServoError("start 3: out of reach")
     return {
         "converged": seed != 1, "success": seed in (0, 4), "reason": "converged" if seed != 1 else "stalled",
-        "iterations": 100 + seed, "initial_translation_error_m": 0.1, "initial_rotation_error_deg": 10.0 + seed,
+        "iterations": 100 + seed, "initial_translation_error_m": 0.1,
+        "initial_rotation_error_deg": 10.0 + seed,
         "initial_rotation_max_component_deg": 8.0, "final_translation_error_m": 0.001 * (1 + seed),
         "final_rotation_error_deg": 0.1 * (1 + seed),
     }

@@ -74,8 +74,9 @@ class DenseServoExperiment:
     def start_box(self) -> tuple[tuple[float, float], tuple[float, float], str]:
         """The start range drawn in a sweep's basin figure: |t| (m), rotation (deg), its label."""
         p = self.params
-        what = "largest theta-u component" if p.start_range == "paper" else "rotation angle"
-        return p.translation_m, p.rotation_deg, f"paper's range ({what})"
+        (t0, t1), (r0, r1) = p.translation_m, p.rotation_deg
+        label = f"paper's range: {t0 * 100:g}-{t1 * 100:g} cm, {r0:g}-{r1:g} deg"
+        return p.translation_m, p.rotation_deg, label
 
     def make_setup(self, rig: Any, arm: Arm, camera: DepthCamera) -> SimSetup:
         return SimSetup(rig, arm, camera, self.params)
