@@ -16,7 +16,13 @@ import yaml
 
 from depthservo.hal.config import RigConfig, parse_rig
 from depthservo.tools.commands.observers import add_observer_flags
-from depthservo.tools.commands.overrides import Flag, add_common_flags, add_model_flags, apply_overrides
+from depthservo.tools.commands.overrides import (
+    Flag,
+    add_common_flags,
+    add_controller_flags,
+    add_model_flags,
+    apply_overrides,
+)
 from depthservo.tools.experiments.dense_servo.params import DenseServoParams
 
 DEMO_RIG_SOURCE = "<demo rig: depthservo/tools/experiments/dense_servo/demo_rig.yaml>"
@@ -31,7 +37,8 @@ def _flags(parser: argparse.ArgumentParser) -> list[Flag]:
     add_common_flags(parser)
     add_observer_flags(parser)
     taken = {"--seed", "--resolution", "--noise", "--max-iterations", "--set", "--quiet", "--out"}
-    return add_model_flags(parser, DenseServoParams, ("experiment", "params"), taken=taken)
+    flags = add_model_flags(parser, DenseServoParams, ("experiment", "params"), taken=taken)
+    return flags + add_controller_flags(parser, "dense_depth", taken)  # the demo rig's controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
