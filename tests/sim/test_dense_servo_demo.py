@@ -176,7 +176,8 @@ def test_bad_resolution_option_is_a_clear_error() -> None:
 
 def test_sweep_refuses_single_run_viewer_and_recording(tmp_path: Path) -> None:
     rig = str(REPO / "configs" / "viper650_kinect_dense.yaml")
-    proc = run_cli("sweep", rig, "--starts", "2", "--record", str(tmp_path / "bag"), "--out", str(tmp_path / "s"))
+    proc = run_cli("sweep", rig, "--starts", "2", "--record", str(tmp_path / "bag"),
+                   "--out", str(tmp_path / "s"))
     assert proc.returncode == 2
     assert "--record watch a single run" in proc.stderr and "depthservo run CONFIG --seed N" in proc.stderr
     assert not (tmp_path / "s").exists() and not (tmp_path / "bag").exists()
