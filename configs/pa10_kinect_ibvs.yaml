@@ -1,4 +1,5 @@
-# Seed 003 (D-IBVS, 003_0162cc40ab6a33d5.txt): IBVS on four circular marks with the depth of each
+# Seed 003 (D-IBVS, "Guidance of robot arms using depth data from RGB-D camera"):
+# IBVS on four circular marks with the depth of each
 # feature from a Kinect on a Mitsubishi PA-10 driven through the UDP bridge, as in the paper.
 #   depthservo run configs/pa10_kinect_ibvs.yaml --law-depth {desired,current,mean}
 #   depthservo run configs/pa10_kinect_ibvs.yaml --compare

@@ -1,7 +1,7 @@
 """Image-based visual servoing on points with depth measured per feature (seed 003, D-IBVS).
 
-The control law is equation (1) of the seed paper (003_0162cc40ab6a33d5.txt, Chaumette and
-Hutchinson 2006)::
+The control law is equation (1) of the seed paper ("Guidance of robot arms using depth data from
+RGB-D camera"; Chaumette and Hutchinson 2006)::
 
     v_c = -lambda L^+ (s - s*)                                                     (1)
 

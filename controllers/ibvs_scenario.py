@@ -1,7 +1,7 @@
 """The geometry of the seed-003 experiment: four marks on a board, the goal and start camera poses.
 
-The paper (003_0162cc40ab6a33d5.txt, equation 4) gives the image positions of the four mark
-centroids at 640x480, at the start and at the goal::
+The paper (%s, equation 4) gives the image
+positions of the four mark centroids at 640x480, at the start and at the goal::
 
     s  = [316,42; 408,41; 325,158; 412,153]
     s* = [349,177; 464,183; 457,314; 342,307]

@@ -1,6 +1,7 @@
 """Point features of seed 003: centroids of circular marks in the colour image, depth per mark.
 
-The seed paper (003_0162cc40ab6a33d5.txt, sections 2 and 4) servos on "the pixel values of the
+The seed paper ("Guidance of robot arms using depth data from RGB-D camera",
+sections 2 and 4) servos on "the pixel values of the
 centroid detected from circle marks", and on the distance of each mark to the RGB-D camera. Here:
 
 * :class:`MarkDetector` thresholds the colour image (grey level below/above a threshold, Otsu's

@@ -1,6 +1,7 @@
 """``depthservo bench ibvs``: run time of the seed-003 law and image processing.
 
-The paper (003_0162cc40ab6a33d5.txt, Table 1) measured 0.80 ms for the visual servoing law and
+The paper ("Guidance of robot arms using depth data from RGB-D camera", Table 1)
+measured 0.80 ms for the visual servoing law and
 100.58 ms for image processing per iteration; the goals here are <= 0.1 ms and <= 10 ms.
 
 * ``law_median_ms``: one :meth:`depthservo.controllers.ibvs.IbvsLaw.step` (four points, measured depths,
