@@ -287,13 +287,7 @@ class ReplayCamera(DepthCamera):
         k = int(self.color_index[i])
         if k >= 0:
             color = tum.read_color_png(self.sequence.rgb_path(k), self.sequence.where_listed(k, "rgb"))
-            if color.shape[:2] != depth.shape:
-                self.count("color_size_mismatch")
-                color = None
-        depth.setflags(write=False)
-        if color is not None:
-            color.setflags(write=False)
-        return depth, color
+        return self._frozen_pair(depth, color)
 
     def _decode_bag(
         self, seq: bag.BagSequence, i: int
@@ -312,9 +306,15 @@ class ReplayCamera(DepthCamera):
             except ValueError as exc:
                 self.count("bad_color_frames")
                 log.debug("%s: colour message %d: %s", self.name, k, exc)
-            if color is not None and color.shape[:2] != depth.shape:
-                self.count("color_size_mismatch")
-                color = None
+        return self._frozen_pair(depth, color)
+
+    def _frozen_pair(
+        self, depth: NDArray[np.float32], color: NDArray[np.uint8] | None
+    ) -> tuple[NDArray[np.float32], NDArray[np.uint8] | None]:
+        """The decoded pair, read-only; a colour image of another size is counted and dropped."""
+        if color is not None and color.shape[:2] != depth.shape:
+            self.count("color_size_mismatch")
+            color = None
         depth.setflags(write=False)
         if color is not None:
             color.setflags(write=False)

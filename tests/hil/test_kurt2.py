@@ -20,21 +20,13 @@ from depthservo.hal.interfaces import LifecycleState
 from depthservo.hal.rig import build_rig
 from depthservo.sim_backends.peers.can_runner import CanPeerRunner
 from depthservo.sim_backends.peers.kurt2_peer import Kurt2Peer
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.hil
 
 
 def _channel() -> str:
     return f"kurt-{uuid.uuid4().hex[:10]}"
-
-
-def _wait(pred: Any, timeout: float, period: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
 
 
 @pytest.fixture
@@ -61,7 +53,7 @@ def test_drives_and_integrates_the_odometry(setup: Any) -> None:
         base.set_velocity(0.3, 0.2)
         time.sleep(0.02)
     base.stop()
-    assert _wait(lambda: abs(peer.speed).max() < 1e-3, 2.0)
+    assert wait_for(lambda: abs(peer.speed).max() < 1e-3, 2.0)
     time.sleep(0.05)
     odo = base.odometry()
     x, y, yaw = peer.pose
@@ -76,9 +68,9 @@ def test_drives_and_integrates_the_odometry(setup: Any) -> None:
 def test_watchdog_stops_the_base_when_commands_stop(setup: Any) -> None:
     base, peer, _ = setup
     base.set_velocity(0.4, 0.0)
-    assert _wait(lambda: peer.speed.min() > 0.2, 2.0)
+    assert wait_for(lambda: peer.speed.min() > 0.2, 2.0)
     # no more set_velocity: the interface watchdog (0.3 s) stops the base, which sends hard stops
-    assert _wait(lambda: abs(peer.target).max() == 0.0, 3.0)
+    assert wait_for(lambda: abs(peer.target).max() == 0.0, 3.0)
     assert base.counters["watchdog_stops"] >= 1
     assert peer.counters["stops"] > 0
 
@@ -88,10 +80,10 @@ def test_limits_and_nan_are_refused_at_the_interface(setup: Any) -> None:
     sent = base.set_velocity(3.0, 0.0)  # above max_linear 1.0: scaled, and ramped (1 m/s^2) from rest
     assert 0.0 < sent[0] < 1.0
     # repeated, the command ramps up to the speed limit and no further
-    assert _wait(lambda: base.set_velocity(3.0, 0.0)[0] == pytest.approx(1.0), 5.0)
+    assert wait_for(lambda: base.set_velocity(3.0, 0.0)[0] == pytest.approx(1.0), 5.0)
     with pytest.raises(CommandRejected):
         base.set_velocity(float("nan"), 0.0)
-    assert _wait(lambda: abs(peer.target).max() == 0.0, 2.0)  # a rejected command stops
+    assert wait_for(lambda: abs(peer.target).max() == 0.0, 2.0)  # a rejected command stops
 
 
 def test_malformed_frames_are_counted_and_dropped(setup: Any) -> None:
@@ -105,8 +97,8 @@ def test_malformed_frames_are_counted_and_dropped(setup: Any) -> None:
             CanFrame(kp.ID_CONTROL, b"\x00\x07" + b"\x00" * 6),
         ):
             bus.send(message_from_frame(frame))
-        assert _wait(lambda: base.counters.get("bad_frames", 0) >= 3, 2.0)
-        assert _wait(lambda: peer.counters.get("bad_frames", 0) >= 1, 2.0)
+        assert wait_for(lambda: base.counters.get("bad_frames", 0) >= 3, 2.0)
+        assert wait_for(lambda: peer.counters.get("bad_frames", 0) >= 1, 2.0)
         assert base.state == LifecycleState.ACTIVE
         base.odometry()
     finally:
@@ -123,7 +115,7 @@ def test_silent_base_is_a_typed_timeout_within_100ms() -> None:
         base.odometry()
         t_mute = time.monotonic()
         runner.mute()
-        assert _wait(lambda: base.health().state == LifecycleState.ERROR, 2.0, 0.001)
+        assert wait_for(lambda: base.health().state == LifecycleState.ERROR, 2.0, 0.001)
         # the driver declared the silence within 100 ms of the last frame (its own clock: this test's
         # thread may be scheduled late on a loaded machine, so its wall time is only a loose check)
         assert base.silence_detected_after_s is not None and base.silence_detected_after_s < 0.1
@@ -134,7 +126,7 @@ def test_silent_base_is_a_typed_timeout_within_100ms() -> None:
         runner.mute(False)
         base.recover()
         base.activate()
-        assert _wait(lambda: base.odometry() is not None, 1.0)
+        assert wait_for(lambda: base.odometry() is not None, 1.0)
     finally:
         base.close()
         runner.stop()

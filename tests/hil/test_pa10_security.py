@@ -32,6 +32,7 @@ from depthservo.sim_backends.peers.kinematic_arm import KinematicArm
 from depthservo.sim_backends.peers.pa10_server import PA10BridgeServer
 from tests.cli import run_cli
 from tests.pa10_peer import CLIENT, KEY, LockstepPeer
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.hil
 
@@ -211,15 +212,6 @@ def test_a_flood_costs_little_and_leaves_the_real_session_alone() -> None:
 
 
 # -- the client side (real sockets on 127.0.0.1) -------------------------------------------------
-def _wait(pred: Any, timeout: float = DEADLINE_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return bool(pred())
-
-
 def _live_pair(**client: Any) -> tuple[PA10BridgeServer, ArmBackend, PA10UdpArm]:
     backend = ArmBackend(KinematicArm("pa10", pa10(), q0=Q0))
     server = PA10BridgeServer(backend, key=KEY, heartbeat_timeout_s=1.0, command_timeout_s=1.0).start()
@@ -241,7 +233,7 @@ def test_the_client_drops_strangers_forgeries_and_sequence_jumps() -> None:
         # a stranger's STATE, even well formed and tagged: not from the server's address
         for key in (WRONG, KEY):
             stranger.sendto(pp.encode(bogus, 1, key=key), client_addr)
-        assert _wait(lambda: arm.counters["foreign_datagrams"] >= 2)
+        assert wait_for(lambda: arm.counters["foreign_datagrams"] >= 2)
         # what a forged source address would deliver (the server's address): nothing verifies
         server_addr = arm._server_addr
         forged = [
@@ -262,7 +254,7 @@ def test_the_client_drops_strangers_forgeries_and_sequence_jumps() -> None:
             arm.set_joint_velocity([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
             return bool(arm.joint_state().position[6] > q0[6] + 0.01)
 
-        assert _wait(moving)
+        assert wait_for(moving)
         arm.stop()
     finally:
         stranger.close()
@@ -288,7 +280,7 @@ def test_the_client_notices_when_its_commands_stop_being_applied() -> None:
                     arm.set_joint_velocity([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2])
             return arm.fault is not None
 
-        assert _wait(faulted)
+        assert wait_for(faulted)
         assert isinstance(arm.fault, DeviceFault) and "applied none" in str(arm.fault)
         assert arm.counters["unacknowledged_commands"] == 1
         assert server.counters["stale_commands"] > 0 and server.counters["commands"] == 0
@@ -302,7 +294,7 @@ def test_the_client_notices_when_its_commands_stop_being_applied() -> None:
             arm.set_joint_velocity([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
             return bool(arm.joint_state().position[6] > q0[6] + 0.01)
 
-        assert _wait(moving) and server.counters["sessions"] == 2
+        assert wait_for(moving) and server.counters["sessions"] == 2
         arm.stop()
     finally:
         arm.close()
@@ -342,11 +334,11 @@ def test_a_real_flood_keeps_the_arm_safe_and_is_counted() -> None:
         thread.join(DEADLINE_S)
         # whatever happened, it is safe: commanded by the client, or stopped by the server
         if arm.fault is not None:
-            assert _wait(lambda: np.allclose(backend.joint_state()[1], 0.0, atol=1e-6))
+            assert wait_for(lambda: np.allclose(backend.joint_state()[1], 0.0, atol=1e-6))
         else:
             assert arm.state == LifecycleState.ACTIVE
         arm.stop()
-        assert _wait(lambda: flood_addr in server.sources and server.sources[flood_addr].datagrams > 0)
+        assert wait_for(lambda: flood_addr in server.sources and server.sources[flood_addr].datagrams > 0)
         src = server.sources[flood_addr]
         assert src.rate_limited + src.bad == src.datagrams  # every one refused and counted
         assert src.datagrams <= sent[0] == 15_000

@@ -19,18 +19,10 @@ from depthservo.hal.errors import DeviceTimeout
 from depthservo.hal.interfaces import LifecycleState
 from depthservo.hal.rig import build_rig
 from depthservo.sim_backends.peers.xsens_peer import PtyXsensRunner, XsensPeer, rotating
+from tests.waiting import wait_for
 
 pytest.importorskip("serial")
 pytestmark = pytest.mark.hil
-
-
-def _wait(pred: Any, timeout: float, period: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
 
 
 @pytest.fixture
@@ -49,7 +41,7 @@ def test_configures_the_unit_and_streams_samples(unit: Any) -> None:
     imu, peer, _ = unit
     assert peer.rate_hz == 100 and (xp.ID_RATE_OF_TURN, 100) in peer.outputs and peer.measuring
     samples: list[Any] = []
-    assert _wait(lambda: samples.extend(imu.read()) or len(samples) >= 50, 5.0)
+    assert wait_for(lambda: samples.extend(imu.read()) or len(samples) >= 50, 5.0)
     s = samples[-1]
     assert s.angular_velocity == pytest.approx([0.001, -0.002, 0.503], abs=1e-6)
     assert s.linear_acceleration[2] == pytest.approx(9.80665, abs=1e-5)
@@ -59,7 +51,7 @@ def test_configures_the_unit_and_streams_samples(unit: Any) -> None:
     yaw = 2 * math.atan2(s.orientation_xyzw[2], s.orientation_xyzw[3])
     assert abs(math.remainder(yaw, 2 * math.pi)) <= math.pi
     imu.deactivate()
-    assert _wait(lambda: not peer.measuring, 2.0)
+    assert wait_for(lambda: not peer.measuring, 2.0)
 
 
 def test_malformed_frames_are_counted_and_dropped(unit: Any) -> None:
@@ -69,10 +61,10 @@ def test_malformed_frames_are_counted_and_dropped(unit: Any) -> None:
     truncated_item = xp.encode(xp.MID_MTDATA2, b"\x80\x20\x0c\x00\x00")
     nan_rate = xp.sample_message(xp.MtSample((float("nan"), 0.0, 0.0), (0.0, 0.0, 9.8)))
     runner.write_raw(b"\x00\x13garbage" + bad_checksum + truncated_item + nan_rate)
-    assert _wait(lambda: imu.counters.get("bad_frames", 0) >= 3, 3.0)
+    assert wait_for(lambda: imu.counters.get("bad_frames", 0) >= 3, 3.0)
     imu.read()
     assert imu.state == LifecycleState.ACTIVE
-    assert _wait(lambda: len(imu.read()) > 0, 2.0)  # the stream goes on
+    assert wait_for(lambda: len(imu.read()) > 0, 2.0)  # the stream goes on
 
 
 def test_silent_unit_is_a_typed_timeout_within_100ms() -> None:
@@ -81,10 +73,10 @@ def test_silent_unit_is_a_typed_timeout_within_100ms() -> None:
     try:
         imu.connect()
         imu.activate()
-        assert _wait(lambda: len(imu.read()) > 0, 3.0)
+        assert wait_for(lambda: len(imu.read()) > 0, 3.0)
         t_mute = time.monotonic()
         runner.mute()
-        assert _wait(lambda: imu.health().state == LifecycleState.ERROR, 2.0, 0.001)
+        assert wait_for(lambda: imu.health().state == LifecycleState.ERROR, 2.0, 0.001)
         # declared within 100 ms of the last packet, by the driver's own clock (see test_kurt2)
         assert imu.silence_detected_after_s is not None and imu.silence_detected_after_s < 0.1
         assert time.monotonic() - t_mute < 1.0
@@ -94,7 +86,7 @@ def test_silent_unit_is_a_typed_timeout_within_100ms() -> None:
         runner.mute(False)
         imu.recover()
         imu.activate()
-        assert _wait(lambda: len(imu.read()) > 0, 3.0)
+        assert wait_for(lambda: len(imu.read()) > 0, 3.0)
     finally:
         imu.close()
         runner.stop()
@@ -126,4 +118,4 @@ def test_built_from_a_rig_file() -> None:
         )
         with rig:
             assert isinstance(rig["imu"], XsensMti)
-            assert _wait(lambda: len(rig["imu"].read()) > 0, 3.0)
+            assert wait_for(lambda: len(rig["imu"].read()) > 0, 3.0)

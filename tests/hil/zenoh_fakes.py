@@ -22,7 +22,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
@@ -36,6 +35,7 @@ from depthservo.hal.interfaces import Arm, DepthCamera, MotionDevice
 from depthservo.hal.registry import backends
 from depthservo.hal.robot_models import MODELS, VIPER_REST_Q
 from depthservo.hal.types import CameraIntrinsics, DepthFrame, JointState
+from tests.waiting import wait_for as wait_for  # the HIL tests call it as zenoh_fakes.wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 log = logging.getLogger("zenoh_fakes")
@@ -287,22 +287,6 @@ def children() -> Iterator[list[subprocess.Popen[bytes]]]:
     finally:
         for p in procs:
             kill(p)
-
-
-#: Shortest deadline of :func:`wait_for` (s): processes on a loaded 2-core machine stall for long
-#: stretches, and a wait returns as soon as its condition holds, so a generous one costs nothing.
-MIN_WAIT_S = 10.0
-
-
-def wait_for(predicate: Any, timeout: float, step: float = 0.01) -> bool:
-    """Poll ``predicate`` until it holds (True) or the deadline passes (False). The deadline is
-    ``timeout`` but at least :data:`MIN_WAIT_S`: tests wait on conditions, they never time them."""
-    t_end = time.monotonic() + max(timeout, MIN_WAIT_S)
-    while time.monotonic() < t_end:
-        if predicate():
-            return True
-        time.sleep(step)
-    return bool(predicate())
 
 
 def commanding(arm: Any, qd: list[float], pred: Any) -> Any:
