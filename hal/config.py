@@ -45,6 +45,7 @@ from typing import Any, Literal
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from yaml.events import Event
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from depthservo.hal.errors import ConfigError, DepthServoError, UnknownBackendError
@@ -433,13 +434,16 @@ class _BoundedLoader(yaml.SafeLoader):
         super().__init__(stream)
         self._depth = 0
 
-    def compose_node(self, parent: Node | None, index: int) -> Node | None:  # type: ignore[override]
+    def compose_node(self, parent: Node | None, index: int) -> Node | None:
         self._depth += 1
         try:
             if self._depth > MAX_YAML_DEPTH:
-                mark = self.peek_event().start_mark
+                # types-PyYAML leaves Parser.peek_event unannotated; it returns an Event, and the
+                # pure-Python parser of SafeLoader marks it with a yaml.error.Mark (not the C one)
+                event: Event = self.peek_event()  # type: ignore[no-untyped-call]
+                mark = event.start_mark if isinstance(event.start_mark, yaml.error.Mark) else None
                 raise _Refused(problem=f"nested more than {MAX_YAML_DEPTH} levels deep", problem_mark=mark)
-            return super().compose_node(parent, index)  # type: ignore[no-untyped-call]
+            return super().compose_node(parent, index)
         finally:
             self._depth -= 1
 
@@ -448,7 +452,7 @@ class _BoundedLoader(yaml.SafeLoader):
         for key_node, _ in node.value:
             if key_node.tag == "tag:yaml.org,2002:merge":
                 continue  # merged keys may be overridden
-            key = self.construct_object(key_node, deep=True)  # type: ignore[no-untyped-call]
+            key = self.construct_object(key_node, deep=True)
             try:
                 if key in first_line:
                     raise _Refused(
@@ -458,7 +462,7 @@ class _BoundedLoader(yaml.SafeLoader):
                 first_line[key] = key_node.start_mark.line
             except TypeError:
                 continue  # an unhashable key: SafeConstructor reports it
-        return super().construct_mapping(node, deep=deep)  # type: ignore[no-any-return]
+        return super().construct_mapping(node, deep=deep)
 
 
 def _expansion(root: Node, source: str) -> None:
@@ -581,11 +585,11 @@ def parse_yaml(text: str, source: str = "<rig>") -> Any:
     loader: _BoundedLoader | None = None
     try:
         loader = _BoundedLoader(text)  # the reader refuses control characters here already
-        node = loader.get_single_node()  # type: ignore[no-untyped-call]
+        node = loader.get_single_node()
         if node is None:
             return None
         _expansion(node, source)
-        return loader.construct_document(node)  # type: ignore[no-untyped-call]
+        return loader.construct_document(node)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
@@ -600,7 +604,7 @@ def parse_yaml(text: str, source: str = "<rig>") -> Any:
         raise ConfigError(source, "", _one_line(f"invalid YAML: {exc}")) from None
     finally:
         if loader is not None:
-            loader.dispose()  # type: ignore[no-untyped-call]
+            loader.dispose()
 
 
 def load_rig(path: str | Path) -> RigConfig:

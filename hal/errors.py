@@ -41,7 +41,7 @@ class UnknownBackendError(DepthServoError, KeyError):
         super().__init__(f"{name!r} is not a known backend (known: {', '.join(known)})")
 
     def __str__(self) -> str:  # KeyError would quote the whole message
-        return self.args[0]
+        return str(self.args[0])
 
 
 class BackendContractError(DepthServoError, TypeError):

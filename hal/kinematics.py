@@ -611,6 +611,9 @@ def damped_pinv(
             "damped_pinv: manipulability_threshold must be finite and > 0, "
             f"got {manipulability_threshold}"
         )
+    u: FloatArray  # numpy types the factors as NDArray[Any]; a float64 J gives float64 factors
+    s: FloatArray
+    vt: FloatArray
     u, s, vt = np.linalg.svd(j, full_matrices=False)
     s_min = float(s[-1])
     eps = float(manipulability_threshold)

@@ -17,9 +17,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypedDict, TypeVar
-
-from pydantic import BaseModel
+from typing import Any, ClassVar, Self, TypedDict, TypeVar
 
 from depthservo.hal.clock import Clock, SimClock, WallClock
 from depthservo.hal.config import DeviceConfig, MountConfig, RigConfig, mount_order, parse_rig, resolve_rig
@@ -161,8 +159,10 @@ class BuiltFromParams:
     wall_time: ClassVar[bool] = False
 
     @classmethod
-    def build(cls, name: str, params: BaseModel, context: DeviceContext) -> Any:
-        factory: Any = cls
+    def build(cls, name: str, params: Any, context: DeviceContext) -> Self:
+        """``params`` is an instance of the class's ``Params`` (the contract of every registered backend)."""
+        # the constructor is the device class's own (the mixin has none to declare)
+        factory: Callable[..., Self] = cls
         return factory(name, params, **context.options(cls, cls.wall_time))
 
 

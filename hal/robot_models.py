@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from depthservo.hal.kinematics import DHChain, DHJoint, FloatArray, translation_z
+from depthservo.hal.kinematics import DHChain, DHJoint, translation_z
+from depthservo.hal.types import FloatArray
 
 DEG = math.pi / 180.0
 
@@ -82,9 +83,9 @@ ACCELERATION_LIMITS: dict[str, tuple[float, ...]] = {
 def _build_chain(
     name: str,
     rows: Sequence[DHRow],
-    q_min: Sequence[float],
-    q_max: Sequence[float],
-    qd_max: Sequence[float],
+    q_min: FloatArray,
+    q_max: FloatArray,
+    qd_max: FloatArray,
     base_T_0: ArrayLike | None,
     n_T_flange: ArrayLike | None,
 ) -> DHChain:

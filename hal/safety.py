@@ -99,7 +99,7 @@ class CartesianLimits:
 
     def scale_twist(self, twist: FloatArray) -> tuple[FloatArray, float]:
         """Scale a 6-vector twist by one factor so that |v| <= linear and |w| <= angular."""
-        v, w = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
+        v, w = float(np.linalg.norm(twist[:3])), float(np.linalg.norm(twist[3:]))
         factor = 1.0
         if v > self.linear_speed:
             factor = min(factor, self.linear_speed / v)

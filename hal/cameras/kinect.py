@@ -86,7 +86,7 @@ def disparity_lut(model: Literal["reciprocal", "tangent"] = "reciprocal") -> NDA
     return z.astype(np.float32)
 
 
-_LUTS = {m: disparity_lut(m) for m in ("reciprocal", "tangent")}  # type: ignore[arg-type]
+_LUTS = {m: disparity_lut(m) for m in ("reciprocal", "tangent")}
 
 
 def raw_to_metres(

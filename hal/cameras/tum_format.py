@@ -255,7 +255,7 @@ def read_depth_png(path: str | Path, scale: float = DEPTH_SCALE, listed_at: str 
         raise TumFormatError(
             p, f"depth image must be 16-bit single-channel, got {raw.dtype} with shape {raw.shape}{where}"
         )
-    return depth_from_png(raw, scale)
+    return depth_from_png(np.asarray(raw, dtype=np.uint16), scale)  # checked above: no copy
 
 
 def write_depth_png(path: str | Path, depth_m: NDArray[np.floating[Any]], scale: float = DEPTH_SCALE) -> int:

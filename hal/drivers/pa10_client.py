@@ -423,7 +423,8 @@ class PA10UdpArm(BuiltFromParams, Arm):
             with self._cond:
                 if not self._commanding or self.fault is not None:
                     raise self.fault or DeviceLost(self.name, "not commanding")
-            self._send(pp.EEVelocity(frame, tuple(float(x) for x in v)), ack=self.params.ack_commands)
+            vx, vy, vz, wx, wy, wz = (float(x) for x in v)
+            self._send(pp.EEVelocity(frame, (vx, vy, vz, wx, wy, wz)), ack=self.params.ack_commands)
             self._moving = bool(np.any(v != 0.0))
             self.watchdog.kick()
             q = self._read_joint_state().position

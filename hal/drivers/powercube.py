@@ -130,7 +130,7 @@ class PowerCubePanTilt(BuiltFromParams, PanTilt):
     def build(cls, name: str, params: PowerCubePanTilt.Params, context: DeviceContext) -> PowerCubePanTilt:
         """On the rig's clock: lockstep with ``clock: {type: sim}``, a wall-time thread otherwise."""
         check_lockstep_bus(context, name, params.interface)
-        return super().build(name, params, context)  # type: ignore[no-any-return]
+        return super().build(name, params, context)
 
     @property
     def lockstep(self) -> bool:
@@ -337,7 +337,9 @@ class PowerCubePanTilt(BuiltFromParams, PanTilt):
     def _read_states(self, timeout: float | None = None) -> dict[int, int]:
         frames = [pc.encode_get_param(m, pc.Param.ACT_STATE) for m in self.module_ids]
         frames += [pc.encode_get_param(m, pc.Param.ACT_FPOS) for m in self.module_ids]
-        expect = {(m, pc.Cmd.GETPARAM, int(pc.Param.ACT_STATE)) for m in self.module_ids}
+        expect: set[tuple[int, int, int | None]] = {
+            (m, pc.Cmd.GETPARAM, int(pc.Param.ACT_STATE)) for m in self.module_ids
+        }
         expect |= {(m, pc.Cmd.GETPARAM, int(pc.Param.ACT_FPOS)) for m in self.module_ids}
         self._request(frames, expect, timeout, command=False)
         with self._data:

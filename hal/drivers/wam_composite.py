@@ -66,7 +66,7 @@ class WamPanTiltArm(BuiltFromParams, Arm):
         """On the rig's clock: lockstep with ``clock: {type: sim}``, wall-time threads otherwise."""
         check_lockstep_bus(context, name, params.wam.interface, "params.wam.interface")
         check_lockstep_bus(context, name, params.pantilt.interface, "params.pantilt.interface")
-        return super().build(name, params, context)  # type: ignore[no-any-return]
+        return super().build(name, params, context)
 
     @property
     def lockstep(self) -> bool:

@@ -26,6 +26,7 @@ configurable resolution (counts/s per unit).
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -222,8 +223,9 @@ def saturate14(value: float) -> int:
     return int(max(-PACKED_MAX, min(PACKED_MAX, v)))
 
 
-def encode_packed(src: int, group: int, prop: int, values: tuple[int, ...] | list[int]) -> CanFrame:
-    """Four 14-bit values (pucks 1..4 of the group, missing ones 0) in one 8-byte frame."""
+def encode_packed(src: int, group: int, prop: int, values: Sequence[float]) -> CanFrame:
+    """Four 14-bit values (pucks 1..4 of the group, missing ones 0) in one 8-byte frame; each is
+    rounded and saturated (:func:`saturate14`)."""
     _check_prop(prop)
     vals = [saturate14(v) for v in values]
     if len(vals) > 4:

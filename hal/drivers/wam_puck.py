@@ -54,7 +54,7 @@ from depthservo.hal.errors import (
 from depthservo.hal.interfaces import Arm, LifecycleState
 from depthservo.hal.rig import BuiltFromParams, DeviceContext, DeviceOptions
 from depthservo.hal.robot_models import wam4
-from depthservo.hal.types import JointState
+from depthservo.hal.types import FloatArray, JointState
 
 log = logging.getLogger(__name__)
 
@@ -122,12 +122,12 @@ class WamPuckArm(BuiltFromParams, Arm):
         p = params or WamPuckArm.Params()
         super().__init__(name, wam4(q_min=p.q_min, q_max=p.q_max, qd_max=p.qd_max), **options)
         self.params = p
-        self.A = np.array(
+        self.A: FloatArray = np.array(
             WAM4_JOINT_FROM_MOTOR if p.joint_from_motor is None else p.joint_from_motor, dtype=float
         )
-        self.A_inv = np.linalg.inv(self.A)
-        self.offset = np.array(p.joint_offset, dtype=float)
-        self.cts = np.full(4, float(p.cts) if p.cts else np.nan)
+        self.A_inv: FloatArray = np.linalg.inv(self.A).astype(np.float64, copy=False)
+        self.offset: FloatArray = np.array(p.joint_offset, dtype=float)
+        self.cts: FloatArray = np.full(4, float(p.cts) if p.cts else np.nan)
         self._link: CanLink | None = None
         self._loop = IOLoop(f"{name}-io", 1.0 / p.rate_hz, self._cycle, self.clock)
         self._cond = threading.Condition()
@@ -157,7 +157,7 @@ class WamPuckArm(BuiltFromParams, Arm):
     def build(cls, name: str, params: WamPuckArm.Params, context: DeviceContext) -> WamPuckArm:
         """On the rig's clock: lockstep with ``clock: {type: sim}``, a wall-time thread otherwise."""
         check_lockstep_bus(context, name, params.interface)
-        return super().build(name, params, context)  # type: ignore[no-any-return]
+        return super().build(name, params, context)
 
     @property
     def lockstep(self) -> bool:
@@ -169,13 +169,13 @@ class WamPuckArm(BuiltFromParams, Arm):
         return self._loop.stats
 
     # -- conversions -----------------------------------------------------------------------
-    def joints_from_counts(self, counts: np.ndarray) -> np.ndarray:
+    def joints_from_counts(self, counts: np.ndarray) -> FloatArray:
         """q = A (2 pi counts / CTS) + q_offset."""
         return self.A @ (2.0 * math.pi * np.asarray(counts, dtype=float) / self.cts) + self.offset
 
-    def motor_velocity_for(self, qd: np.ndarray) -> np.ndarray:
+    def motor_velocity_for(self, qd: np.ndarray) -> FloatArray:
         """Motor angular velocities (rad/s) for joint velocities: w = A^-1 q_dot."""
-        return self.A_inv @ np.asarray(qd, dtype=float)
+        return self.A_inv @ np.asarray(qd, dtype=np.float64)
 
     # -- lifecycle -------------------------------------------------------------------------
     def _connect(self) -> None:

@@ -23,15 +23,16 @@ import logging
 import math
 import threading
 from collections import deque
-from typing import Any, Unpack
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from depthservo.hal.clock import Clock
 from depthservo.hal.drivers import xsens_protocol as xp
 from depthservo.hal.errors import DeviceError, DeviceTimeout, MissingDependencyError, ProtocolError
 from depthservo.hal.interfaces import Imu, LifecycleState
-from depthservo.hal.rig import BuiltFromParams, DeviceOptions
+from depthservo.hal.rig import BuiltFromParams
 from depthservo.hal.types import ImuSample
 
 log = logging.getLogger(__name__)
@@ -54,9 +55,10 @@ class XsensMti(BuiltFromParams, Imu):
         queue_size: int = Field(2000, gt=0, description="samples kept between reads")
 
     def __init__(
-        self, name: str, params: XsensMti.Params | None = None, **options: Unpack[DeviceOptions]
+        self, name: str, params: XsensMti.Params | None = None, clock: Clock | None = None
     ) -> None:
-        super().__init__(name, **options)
+        # an IMU is not a motion device: the rig gives it a clock and no watchdog timeout
+        super().__init__(name, clock)
         self.params = params or XsensMti.Params()
         self._serial: Any = None
         self._parser = xp.XbusParser()
