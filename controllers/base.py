@@ -73,8 +73,9 @@ class LawOutput:
         return self.status in (StepStatus.OK, StepStatus.SEARCHING)
 
     @classmethod
-    def hold(cls, status: StepStatus, frame: Frame = Frame.CAMERA, **info: Any) -> LawOutput:
-        """Zero velocity with a named status (bad input, lost features, ...)."""
+    def hold(cls, status: StepStatus, frame: Frame = Frame.CAMERA, /, **info: Any) -> LawOutput:
+        """Zero velocity with a named status (bad input, lost features, ...); ``status`` and ``frame``
+        are positional, so every keyword (a measurement's ``info`` passed on) goes into ``info``."""
         return cls(status=status, twist=Twist.zero(frame), info=dict(info))
 
     def speeds(self) -> tuple[float, float]:

@@ -166,9 +166,10 @@ class _SphereLaw:
     ) -> FloatArray | LawOutput:
         """The sphere centre for the law: compensated when both joint vectors are given."""
         qn, qf = self._joints(q_now), self._joints(q_frame)
-        for q in (qn, qf):
-            if isinstance(q, LawOutput):
-                return q
+        if isinstance(qn, LawOutput):
+            return qn
+        if isinstance(qf, LawOutput):
+            return qf
         if qn is None or qf is None:
             return np.asarray(det.position, dtype=np.float64)
         p = self.compensate(det.position, qf, qn)
@@ -297,6 +298,7 @@ class JacobianPbvsLaw(_SphereLaw):
         q = self._joints(joint_position)
         if isinstance(q, LawOutput):
             return q
+        assert q is not None  # _joints gives None only for None joints, refused above
         pos = self._position(det, q, frame_joint_position)
         if isinstance(pos, LawOutput):
             return pos

@@ -18,9 +18,12 @@ the statistics and get weight 0.
 from __future__ import annotations
 
 import math
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+_Float = TypeVar("_Float", bound=np.floating[Any])
 
 #: Tukey's constant for 95 % asymptotic efficiency on Gaussian data.
 TUKEY_C = 4.6851
@@ -134,12 +137,12 @@ def tukey_weights(
 
 
 def tukey_from_location_scale(
-    residuals: NDArray[np.floating],
+    residuals: NDArray[_Float],
     median: float,
     scale: float,
     c: float = TUKEY_C,
-    out: NDArray[np.floating] | None = None,
-) -> NDArray[np.floating]:
+    out: NDArray[_Float] | None = None,
+) -> NDArray[_Float]:
     """w = fmax(1 - ((r - median) / (c scale))^2, 0)^2, i.e. Tukey's biweight; NaN -> 0.
 
     Keeps the residuals' float dtype (float32 in the fast servo law); writes into ``out`` if
@@ -147,7 +150,7 @@ def tukey_from_location_scale(
     """
     r = np.asarray(residuals)
     dtype = r.dtype if np.issubdtype(r.dtype, np.floating) else np.float64
-    t = np.subtract(r, np.asarray(median, dtype=dtype), dtype=dtype, out=out)
+    t: NDArray[_Float] = np.subtract(r, np.asarray(median, dtype=dtype), dtype=dtype, out=out)
     t *= np.asarray(1.0 / (c * scale), dtype=dtype)
     np.multiply(t, t, out=t)
     np.subtract(np.asarray(1.0, dtype=dtype), t, out=t)

@@ -183,8 +183,9 @@ class Candidate:
 
 def _rays(pts: FloatArray, k: CameraIntrinsics) -> FloatArray:
     """Unit ray directions of pixels (u, v), shape (n, 3)."""
-    d = np.column_stack([(pts[:, 0] - k.cx) / k.fx, (pts[:, 1] - k.cy) / k.fy, np.ones(len(pts))])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    d: FloatArray = np.column_stack([(pts[:, 0] - k.cx) / k.fx, (pts[:, 1] - k.cy) / k.fy, np.ones(len(pts))])
+    lengths: FloatArray = np.linalg.norm(d, axis=1, keepdims=True)  # numpy types a norm over an axis Any
+    return d / lengths
 
 
 def fit_silhouette_cone(pts: FloatArray, k: CameraIntrinsics) -> tuple[FloatArray, float] | None:
@@ -447,7 +448,7 @@ class SphereDetector:
         on_outline = nearest_out[cv_, cu] > d_c + thr
         gu, gv = cu + xa, cv_ + ya
         border = (gu <= 0) | (gv <= 0) | (gu >= cols - 1) | (gv >= rows - 1)
-        sil = contour[on_outline & ~border].astype(np.float64)
+        sil: FloatArray = contour[on_outline & ~border].astype(np.float64)
         sil[:, 0] += xa
         sil[:, 1] += ya
         return sil
