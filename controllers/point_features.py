@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Literal, cast
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -108,8 +108,8 @@ class MarkDetector:
             t = cv2.threshold(np.ascontiguousarray(grey[::2, ::2]), 0, 255, mode | cv2.THRESH_OTSU)[0]
         else:
             t = float(p.threshold)
-        # OpenCV thresholds a uint8 image into a uint8 mask (its stubs say only "a Mat")
-        return cast(NDArray[np.uint8], cv2.threshold(grey, t, 255, mode)[1]), float(t)
+        # OpenCV thresholds a uint8 image into a uint8 mask: asarray types it and copies nothing
+        return np.asarray(cv2.threshold(grey, t, 255, mode)[1], dtype=np.uint8), float(t)
 
     def detect(self, color: NDArray[np.uint8]) -> Detection:
         """Blobs of the mask that look like marks (size and ellipse tests), with their moments.

@@ -55,16 +55,18 @@ def voxel_filter(points: FloatArray, voxel_size: float) -> FloatArray:
     cells -= cells.min(axis=0)
     shape = cells.max(axis=0) + 1
     size = int(np.prod(shape))
+    sums: FloatArray  # per-voxel sums of the points (numpy types column_stack Any)
     if size <= 8_000_000:  # a dense grid of bins: linear time
         keys = (cells[:, 0] * shape[1] + cells[:, 1]) * shape[2] + cells[:, 2]
         counts = np.bincount(keys, minlength=size)
         occupied = np.flatnonzero(counts)
         sums = np.column_stack([np.bincount(keys, points[:, i], size)[occupied] for i in range(3)])
-        return sums / counts[occupied, None]  # type: ignore[no-any-return]
+        return sums / counts[occupied, None]
     keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]  # sparse: sort the keys
+    n: NDArray[np.intp]  # the points per voxel (numpy types np.unique's outputs Any)
     _, inverse, n = np.unique(keys, return_inverse=True, return_counts=True)
     sums = np.column_stack([np.bincount(inverse, points[:, i], len(n)) for i in range(3)])
-    return sums / n[:, None]  # type: ignore[no-any-return]
+    return sums / n[:, None]
 
 
 class PointCloudSettings(BaseModel):

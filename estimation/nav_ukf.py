@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -71,7 +72,7 @@ def _state_add(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _x_mean(sigmas: FloatArray, wm: FloatArray) -> FloatArray:
-    x = np.dot(wm, sigmas)
+    x: FloatArray = np.dot(wm, sigmas)  # numpy types np.dot Any
     ang = sigmas[:, [ROLL, PITCH, YAW]]
     x[[ROLL, PITCH, YAW]] = np.arctan2(wm @ np.sin(ang), wm @ np.cos(ang))
     return x
@@ -179,11 +180,11 @@ class PaperUkf:
     # -- state -----------------------------------------------------------------------------------
     @property
     def x(self) -> FloatArray:
-        return self.kf.x
+        return cast(FloatArray, self.kf.x)  # filterpy is untyped; the state is the float64 vector set above
 
     @property
     def P(self) -> FloatArray:
-        return self.kf.P
+        return cast(FloatArray, self.kf.P)  # filterpy is untyped; the covariance is float64 as set above
 
     @property
     def yaw(self) -> float:

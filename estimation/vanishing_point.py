@@ -114,7 +114,7 @@ def direction_pixel(direction: FloatArray, k: CameraIntrinsics) -> FloatArray | 
 
 def vp_direction(uv: FloatArray, k: CameraIntrinsics) -> FloatArray:
     """r_3 = K^-1 (u, v, 1) normalised: the unit direction (z > 0) of vanishing point (u, v)."""
-    r = np.array([(uv[0] - k.cx) / k.fx, (uv[1] - k.cy) / k.fy, 1.0])
+    r: FloatArray = np.array([(uv[0] - k.cx) / k.fx, (uv[1] - k.cy) / k.fy, 1.0])
     return r / np.linalg.norm(r)
 
 

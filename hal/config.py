@@ -51,6 +51,7 @@ from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 from depthservo.hal.errors import ConfigError, DepthServoError, UnknownBackendError
 from depthservo.hal.kinematics import make_transform
 from depthservo.hal.registry import backends, controllers, experiments
+from depthservo.hal.types import FloatArray
 
 DeviceKind = Literal["depth_camera", "arm", "pan_tilt", "wheeled_base", "imu"]
 
@@ -105,7 +106,7 @@ class TransformConfig(Strict):
             raise ValueError("must be three finite numbers")
         return v
 
-    def matrix(self) -> np.ndarray:
+    def matrix(self) -> FloatArray:
         return make_transform(np.array(self.translation), np.radians(self.rpy_deg))
 
 

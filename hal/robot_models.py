@@ -27,8 +27,9 @@ name                      dof   source of the geometry
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -509,8 +510,22 @@ def pa10(
     )
 
 
+class ModelFactory(Protocol):
+    """A robot model function: the chain, with optional keyword overrides of its limits and ends."""
+
+    def __call__(
+        self,
+        *,
+        q_min: ArrayLike | None = None,
+        q_max: ArrayLike | None = None,
+        qd_max: ArrayLike | None = None,
+        base_T_0: ArrayLike | None = None,
+        n_T_flange: ArrayLike | None = None,
+    ) -> DHChain: ...
+
+
 #: Model name -> factory with default parameters.
-MODELS: dict[str, Callable[[], DHChain]] = {
+MODELS: dict[str, ModelFactory] = {
     "viper650": viper650,
     "viper850": viper850,
     "wam4": wam4,

@@ -29,7 +29,7 @@ import logging
 import math
 from abc import abstractmethod
 from dataclasses import fields as dataclass_fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, Protocol, Self, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,11 +54,36 @@ from depthservo.sim_backends.world import RenderResult, RenderSpec, SimWorld, wo
 
 log = logging.getLogger(__name__)
 
+
+_M_co = TypeVar("_M_co", covariant=True)
+
+
+class SimCameraParams(Protocol[_M_co]):
+    """What :class:`SimCamera` reads of a model's ``Params`` (a pydantic model); ``model()`` gives
+    the sensor model."""
+
+    @property
+    def near_plane(self) -> float: ...
+    @property
+    def far_plane(self) -> float: ...
+    @property
+    def noise(self) -> bool: ...
+    @property
+    def see_mount(self) -> bool: ...
+    @property
+    def seed_offset(self) -> int | None: ...
+    def intrinsics(self) -> CameraIntrinsics: ...
+    def model(self) -> _M_co: ...
+
+
+_M = TypeVar("_M")  # a camera's sensor model
+_P = TypeVar("_P", bound=SimCameraParams[Any])  # its Params
+
 KINECT_INTRINSICS_640 = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
 TOF_INTRINSICS = CameraIntrinsics(250.3, 250.3, 89.2, 70.0, 176, 144)
 
 
-class SimCamera(SimDevice, DepthCamera, GroundTruth):
+class SimCamera(SimDevice, DepthCamera, GroundTruth, Generic[_P, _M]):
     """Shared machinery of the simulated cameras: pose, frame timing, rendering.
 
     A model's ``Params`` give ``intrinsics()``, ``model()`` (its sensor model), the rendering
@@ -66,22 +91,23 @@ class SimCamera(SimDevice, DepthCamera, GroundTruth):
     rendering into measurements.
     """
 
-    Params: ClassVar[type[BaseModel]]
+    Params: type[_P]
     Noise: ClassVar[Any]
 
     def __init__(
         self,
         name: str,
         world: SimWorld,
-        params: Any = None,
+        params: _P | None = None,
         parent: SimMount | None = None,
         parent_T_camera: ArrayLike | None = None,
     ) -> None:
         super().__init__(name, world.clock)
         self.world = world
-        self.params = pr = params if params is not None else self.Params.model_validate({})
+        pr = params if params is not None else self.Params()  # Params(): the defaults
+        self.params: _P = pr
         self.spec = RenderSpec(pr.intrinsics(), pr.near_plane, pr.far_plane)
-        self.model = pr.model()
+        self.model: _M = pr.model()
         self.noise_model = self.Noise(self.model, self.spec.intrinsics)
         self.noise: bool = pr.noise
         self._rate = self._frame_rate()
@@ -104,7 +130,7 @@ class SimCamera(SimDevice, DepthCamera, GroundTruth):
         return self._rate
 
     @classmethod
-    def build(cls, name: str, params: BaseModel, context: DeviceContext) -> SimCamera:
+    def build(cls, name: str, params: _P, context: DeviceContext) -> Self:
         world = world_for(context)
         parent, transform = _resolve_pose(context, name, world)
         return cls(name, world, params, parent=parent, parent_T_camera=transform)
@@ -333,7 +359,7 @@ class KinectParams(BaseModel):
         return full if self.width == 640 else full.scaled(self.width, self.height)
 
 
-class SimKinect(SimCamera):
+class SimKinect(SimCamera[KinectParams, KinectModel]):
     """Simulated Kinect v1: depth (structured-light model) and a colour image, 30 Hz.
 
     Depth and colour are seen from one viewpoint by default (registered); ``depth_baseline_m``
@@ -341,7 +367,7 @@ class SimKinect(SimCamera):
     between libfreenect-like registered depth and raw (unregistered) depth.
     """
 
-    Params: ClassVar[type[BaseModel]] = KinectParams
+    Params = KinectParams
     Noise = KinectNoise
 
     def _frame_rate(self) -> float:
@@ -451,10 +477,10 @@ class ToFParams(BaseModel):
         return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, 176, 144)
 
 
-class SimToF(SimCamera):
+class SimToF(SimCamera[ToFParams, ToFModel]):
     """Simulated time-of-flight camera: 176x144 distance and amplitude images from one chip."""
 
-    Params: ClassVar[type[BaseModel]] = ToFParams
+    Params = ToFParams
     Noise = ToFNoise
 
     def _frame_rate(self) -> float:

@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike
 from depthservo.hal.config import RigConfig
 from depthservo.hal.errors import ConfigError, LifecycleError
 from depthservo.hal.kinematics import DHChain, make_transform
+from depthservo.hal.rig import DeviceContext
 from depthservo.hal.types import FloatArray
 from depthservo.sim_backends.joints import JointIntegrator
 from depthservo.sim_backends.urdf import matrix_to_rpy, write_urdf
@@ -62,7 +63,7 @@ class UrdfJoints(SimDevice):
             physicsClientId=self.world.client,
         )
         self.world.scene.register_body(self.body, 0.4)
-        self.world.attach(self)  # type: ignore[arg-type]
+        self.world.attach(self)
         self.sim_sync()
 
     def _write_joint_velocity(self, qd: FloatArray) -> None:
@@ -119,7 +120,7 @@ def base_pose(
     return make_transform(t, r), False
 
 
-def mount_parent(ctx: Any, name: str) -> tuple[SimMount | None, FloatArray | None]:
+def mount_parent(ctx: DeviceContext, name: str) -> tuple[SimMount | None, FloatArray | None]:
     """(parent device or None for the world, parent_T_device or None when the rig has no mount)."""
     dev_cfg = ctx.rig.devices[name]
     mount = dev_cfg.mount
@@ -141,7 +142,7 @@ def mount_parent(ctx: Any, name: str) -> tuple[SimMount | None, FloatArray | Non
     return parent, transform
 
 
-def camera_mount_on(ctx: Any, arm_name: str) -> FloatArray | None:
+def camera_mount_on(ctx: DeviceContext, arm_name: str) -> FloatArray | None:
     """e_T_c of a depth camera carried by ``arm_name`` (directly or via its wrist pan-tilt), if any."""
     devices = ctx.rig.devices
     for cfg in devices.values():

@@ -493,7 +493,7 @@ class SimWorld:
             data = p.getVisualShapeData(body, physicsClientId=self.client)
             per_link: dict[int, tuple[float, float, float, float]] = {}
             for entry in data:
-                per_link.setdefault(int(entry[1]), tuple(entry[7]))  # type: ignore[arg-type]
+                per_link.setdefault(int(entry[1]), tuple(entry[7]))
             cache = list(per_link.items())
             self._hidden_cache[body] = cache
         for link, rgba in cache:

@@ -35,12 +35,11 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import yaml
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from depthservo.hal.errors import ConfigError
 from depthservo.hal.types import CameraIntrinsics
@@ -114,7 +113,7 @@ def load_recording(path: str | Path, max_frames: int | None = None) -> Recording
         raise ConfigError(str(folder), "", "not a folder: give a TUM RGB-D folder (depth.txt, depth/*.png)")
     clock = SimClock()
     params = ReplayParams.model_validate({"path": str(folder), "color": False})
-    cam = ReplayCamera.build("recording", params, SimpleNamespace(source="", clock=clock))
+    cam = ReplayCamera("recording", params, clock)  # outside a rig: the path is taken as given
     frames = []
     with cam:
         t0 = clock.now()
@@ -133,11 +132,11 @@ def load_recording(path: str | Path, max_frames: int | None = None) -> Recording
 # ------------------------------------------------------------------------------------------------
 
 
-def _png_round(z: NDArray, depth_scale: float) -> NDArray[np.float64]:
+def _png_round(z: ArrayLike, depth_scale: float) -> NDArray[np.float64]:
     return np.rint(np.asarray(z, dtype=np.float64) * depth_scale) / depth_scale
 
 
-def depth_unit(values: NDArray, file_unit: float) -> float:
+def depth_unit(values: ArrayLike, file_unit: float) -> float:
     """The depth grid of the recording when coarser than its file's unit (1 mm for OpenNI), else 0.
 
     The differences between distinct depths, in file units, are then all multiples of that grid
@@ -169,7 +168,7 @@ def invalid_border(column_valid: F64, row_valid: F64, width: int) -> tuple[int, 
     k = 640.0 / width
     left, right = run(column_valid)
     top, bottom = run(row_valid)
-    return tuple(round(b * k) for b in (left, right, top, bottom))  # type: ignore[return-value]
+    return round(left * k), round(right * k), round(top * k), round(bottom * k)
 
 
 def _kinect_noise(params: dict[str, Any], intrinsics: CameraIntrinsics, scale: float | None = None) -> Any:
@@ -228,7 +227,7 @@ def incidence_ratio(coef: F64, centres: F64, intr: CameraIntrinsics, max_deg: fl
     n = np.stack([nx, ny, coef[:, 0] - nx * x - ny * y], axis=1)
     ray = np.stack([x, y, np.ones_like(x)], axis=1)
     cos = np.abs(np.sum(n * ray, axis=1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1))
-    th = np.minimum(np.arccos(np.clip(cos, 0.0, 1.0)), math.radians(max_deg))
+    th: F64 = np.minimum(np.arccos(np.clip(cos, 0.0, 1.0)), math.radians(max_deg))  # norms over an axis: Any
     return th / (math.pi / 2 - th)
 
 

@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 
@@ -24,7 +25,7 @@ def save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def show_depth(ax: plt.Axes, depth: np.ndarray, title: str, vmin: float | None = None,
+def show_depth(ax: Axes, depth: np.ndarray, title: str, vmin: float | None = None,
                vmax: float | None = None, cmap: str = "viridis") -> None:
     """Depth image with invalid pixels (0 / NaN) shown in white."""
     shown = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan)

@@ -53,12 +53,15 @@ import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.intp]
+_S = TypeVar("_S", bound=np.generic)
 
 #: Depth-bin edges (m) of the axial-noise table.
 DEFAULT_BINS: tuple[float, ...] = (0.5, 0.65, 0.8, 1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0)
@@ -150,7 +153,7 @@ class DepthStats:
 # ------------------------------------------------------------------------------------------------
 
 
-def _tiles(a: NDArray, t: int) -> NDArray:
+def _tiles(a: NDArray[_S], t: int) -> NDArray[_S]:
     """(H, W) -> (N, t, t) non-overlapping tiles (the right and bottom remainders are dropped)."""
     h, w = a.shape
     nh, nw = h // t, w // t
@@ -171,7 +174,7 @@ def tile_centres(shape: tuple[int, ...], tile_px: int = 15) -> F64:
     return np.stack([u.ravel() * t + (t - 1) / 2, v.ravel() * t + (t - 1) / 2], axis=1).astype(np.float64)
 
 
-def tile_planes(z: NDArray, tile_px: int = 15) -> tuple[F64, F64, F64, F64]:
+def tile_planes(z: ArrayLike, tile_px: int = 15) -> tuple[F64, F64, F64, F64]:
     """(plane coefficients (N, 3), residuals (N, T, T) in m, RMS (N,), median depth (N,)).
 
     Of the fully measured T x T tiles; the plane is 1/z = c0 + c1 u + c2 v with (u, v) from the
@@ -189,12 +192,14 @@ def tile_planes(z: NDArray, tile_px: int = 15) -> tuple[F64, F64, F64, F64]:
     return coef, res.reshape(-1, t, t), rms, np.median(tz, axis=1)
 
 
-def full_tiles(z: NDArray, tile_px: int = 15) -> NDArray[np.bool_]:
+def full_tiles(z: ArrayLike, tile_px: int = 15) -> NDArray[np.bool_]:
     """Which T x T tiles (in tile order) have every pixel measured."""
-    return np.all(_tiles(np.asarray(z), tile_px).reshape(-1, tile_px * tile_px) > 0, axis=1)
+    tiles = _tiles(np.asarray(z), tile_px).reshape(-1, tile_px * tile_px)
+    full: NDArray[np.bool_] = np.all(tiles > 0, axis=1)  # numpy types np.all over an axis Any
+    return full
 
 
-def tile_plane_residuals(z: NDArray, tile_px: int = 15) -> tuple[F64, F64, F64]:
+def tile_plane_residuals(z: ArrayLike, tile_px: int = 15) -> tuple[F64, F64, F64]:
     """(residuals (N, T, T) in m, tile RMS (N,), tile median depth (N,)) of the fully measured tiles."""
     _, res, rms, zmed = tile_planes(z, tile_px)
     return res, rms, zmed
@@ -213,8 +218,8 @@ def lag1(res: F64) -> tuple[F64, F64]:
 
 
 def row_jumps(
-    z: NDArray, max_gap: int, jump_m: float = JUMP_M, jump_w: float = JUMP_W
-) -> tuple[NDArray, NDArray, NDArray]:
+    z: ArrayLike, max_gap: int, jump_m: float = JUMP_M, jump_w: float = JUMP_W
+) -> tuple[I64, F64, F64]:
     """(gap, z(u1), z(u2)) of consecutive measured pixels u1 < u2 of rows across a depth edge.
 
     An edge: |z(u2) - z(u1)| > ``jump_m`` and |1/z(u2) - 1/z(u1)| > ``jump_w`` (1/m), at most
@@ -247,7 +252,7 @@ def row_jumps(
     return gap[steep], z_left[steep], z_left[steep] + dz[steep]
 
 
-def mixed_windows(z: NDArray, jump_m: float = JUMP_M) -> tuple[int, int]:
+def mixed_windows(z: ArrayLike, jump_m: float = JUMP_M) -> tuple[int, int]:
     """(windows, mixed) of five measured pixels across a row jump (see the module doc)."""
     z = np.asarray(z, dtype=np.float64)
     n = z.shape[1] - 4
@@ -262,7 +267,7 @@ def mixed_windows(z: NDArray, jump_m: float = JUMP_M) -> tuple[int, int]:
     return int(win.sum()), int(mixed.sum())
 
 
-def isolated_holes(z: NDArray, max_px: int, ring_px: int = 2) -> tuple[int, int]:
+def isolated_holes(z: ArrayLike, max_px: int, ring_px: int = 2) -> tuple[int, int]:
     """(isolated small holes, those of them on a smooth surface) of one frame.
 
     A hole: a 4-connected unmeasured region of at most ``max_px`` pixels whose surroundings
@@ -297,7 +302,7 @@ def isolated_holes(z: NDArray, max_px: int, ring_px: int = 2) -> tuple[int, int]
     return int(np.count_nonzero(isolated)), int(np.count_nonzero(isolated & (n_rough == 0)))
 
 
-def plain_tiles(z: NDArray, tile_px: int, step: float = REFERENCE_STEP) -> tuple[int, int, int]:
+def plain_tiles(z: ArrayLike, tile_px: int, step: float = REFERENCE_STEP) -> tuple[int, int, int]:
     """(plain tiles, their pixels, their unmeasured pixels) of a frame (see the module doc)."""
     t = tile_px
     tiles = _tiles(np.asarray(z, dtype=np.float64), t).reshape(-1, t * t)
@@ -321,7 +326,7 @@ def plain_tiles(z: NDArray, tile_px: int, step: float = REFERENCE_STEP) -> tuple
     return int(plain.sum()), int(plain.sum()) * t * t, int(np.sum(1.0 - mm[plain]))
 
 
-def fit_levels(depths: NDArray, min_levels: int = 20) -> tuple[float, float, float] | None:
+def fit_levels(depths: ArrayLike, min_levels: int = 20) -> tuple[float, float, float] | None:
     """(step s, offset w0, RMS in steps) of the levels w = 1/z = w0 + n s of distinct depths, or None.
 
     ``depths``: the distinct measured depths (m). The recording's own depth resolution r (the
@@ -416,7 +421,7 @@ class DepthStatsAccumulator:
     _valid: int = 0
     _pixels: int = 0
     _depth_hist: F64 = field(default_factory=lambda: np.zeros(2000))
-    _gaps: list[NDArray] = field(default_factory=list)
+    _gaps: list[I64] = field(default_factory=list)
     _z1: list[F64] = field(default_factory=list)
     _z2: list[F64] = field(default_factory=list)
     _windows: int = 0
@@ -427,7 +432,7 @@ class DepthStatsAccumulator:
     _plain_px: int = 0
     _plain_missing: int = 0
 
-    def add(self, depth: NDArray) -> None:
+    def add(self, depth: ArrayLike) -> None:
         """Add one depth frame (metres, 0 = no measurement)."""
         z = np.asarray(depth, dtype=np.float64)
         z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
@@ -466,7 +471,7 @@ class DepthStatsAccumulator:
         self._plain_px += n_px
         self._plain_missing += n_missing
 
-    def add_all(self, frames: Iterable[NDArray]) -> DepthStatsAccumulator:
+    def add_all(self, frames: Iterable[ArrayLike]) -> DepthStatsAccumulator:
         for f in frames:
             self.add(f)
         return self
@@ -481,7 +486,7 @@ class DepthStatsAccumulator:
         """(N, 2) pixel centres of the tiles of :meth:`planes`."""
         return np.concatenate(self._centres) if self._centres else np.zeros((0, 2))
 
-    def edges(self) -> tuple[NDArray, F64, F64]:
+    def edges(self) -> tuple[I64, F64, F64]:
         """(gap, left depth, right depth) of every row edge counted by the edge statistics."""
         if not self._gaps:
             return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
@@ -523,6 +528,6 @@ class DepthStatsAccumulator:
         )
 
 
-def depth_stats(frames: Iterable[NDArray], **kw: object) -> DepthStats:
+def depth_stats(frames: Iterable[ArrayLike], **kw: object) -> DepthStats:
     """The statistics of a sequence of depth maps (keyword arguments: :class:`DepthStatsAccumulator`)."""
     return DepthStatsAccumulator(**kw).add_all(frames).result()  # type: ignore[arg-type]

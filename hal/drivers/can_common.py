@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from depthservo.hal.clock import Clock, SimClock, Timer
 from depthservo.hal.errors import ConfigError, DeviceError, DeviceLost, MissingDependencyError, ProtocolError
@@ -290,7 +291,7 @@ class CycleStats:
         with self._lock:
             self._durations.append(duration)
 
-    def values(self) -> np.ndarray:
+    def values(self) -> NDArray[np.float64]:
         with self._lock:
             return np.array(self._durations, dtype=np.float64)
 

@@ -28,7 +28,14 @@ from typing import Any, Unpack
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.hal.drivers import kurt2_protocol as kp
-from depthservo.hal.drivers.can_common import IOLoop, open_bus, receive_frame, send_frames, shutdown_bus
+from depthservo.hal.drivers.can_common import (
+    CycleStats,
+    IOLoop,
+    open_bus,
+    receive_frame,
+    send_frames,
+    shutdown_bus,
+)
 from depthservo.hal.errors import DeviceError, DeviceTimeout, ProtocolError
 from depthservo.hal.interfaces import LifecycleState, WheeledBase
 from depthservo.hal.rig import BuiltFromParams, DeviceOptions
@@ -78,7 +85,7 @@ class Kurt2Base(BuiltFromParams, WheeledBase):
         self.silence_detected_after_s: float | None = None
 
     @property
-    def stats(self) -> Any:
+    def stats(self) -> CycleStats:
         return self._loop.stats
 
     # -- lifecycle ---------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from depthservo.hal.drivers import powercube_protocol as pc
-from depthservo.hal.drivers.can_common import CanFrame, CanLink, IOLoop, check_lockstep_bus
+from depthservo.hal.drivers.can_common import CanFrame, CanLink, CycleStats, IOLoop, check_lockstep_bus
 from depthservo.hal.errors import ConfigError, DeviceError, DeviceTimeout, ProtocolError
 from depthservo.hal.interfaces import LifecycleState, PanTilt
 from depthservo.hal.rig import BuiltFromParams, DeviceContext, DeviceOptions
@@ -139,7 +139,7 @@ class PowerCubePanTilt(BuiltFromParams, PanTilt):
 
     # -- public extras ---------------------------------------------------------------------
     @property
-    def stats(self) -> Any:
+    def stats(self) -> CycleStats:
         """Durations of the recent I/O cycles (:class:`depthservo.hal.drivers.can_common.CycleStats`)."""
         return self._loop.stats
 

@@ -35,13 +35,13 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Literal, Unpack
+from typing import Literal, Unpack
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from depthservo.hal.drivers import wam_protocol as wp
-from depthservo.hal.drivers.can_common import CanFrame, CanLink, IOLoop, check_lockstep_bus
+from depthservo.hal.drivers.can_common import CanFrame, CanLink, CycleStats, IOLoop, check_lockstep_bus
 from depthservo.hal.drivers.wam_protocol import WAM4_JOINT_FROM_MOTOR
 from depthservo.hal.errors import (
     ConfigError,
@@ -165,7 +165,7 @@ class WamPuckArm(BuiltFromParams, Arm):
         return self._loop.lockstep
 
     @property
-    def stats(self) -> Any:
+    def stats(self) -> CycleStats:
         return self._loop.stats
 
     # -- conversions -----------------------------------------------------------------------

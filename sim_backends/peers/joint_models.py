@@ -132,6 +132,10 @@ class DeviceJoints:
         self.clock: Clock = clock if clock is not None else device.clock
         n = device.limits.dof
         self.indices = list(range(n)) if indices is None else list(indices)
+        self._t0: float
+        self._cmd: FloatArray
+        self._lock: threading.RLock
+        self._shared_sent: list[tuple[FloatArray, float] | None]
         if share_with is not None:
             self._t0, self._cmd, self._lock = share_with._t0, share_with._cmd, share_with._lock
             self._shared_sent = share_with._shared_sent
@@ -139,7 +143,7 @@ class DeviceJoints:
             self._t0 = self.clock.now()
             self._cmd = np.zeros(n)
             self._lock = threading.RLock()
-            self._shared_sent: list[tuple[FloatArray, float] | None] = [None]
+            self._shared_sent = [None]
         self.refresh_s = refresh_s
         self.command_errors = 0
 

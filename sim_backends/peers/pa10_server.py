@@ -40,7 +40,7 @@ import threading
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -550,7 +550,9 @@ class PA10BridgeServer:
                 self.backend.set_joint_velocity(qd)
                 s.moving = bool(np.any(qd != 0.0))
             elif isinstance(msg, pp.EEVelocity):
-                frame = "base" if msg.frame == pp.TwistFrame.BASE else "end_effector"
+                frame: Literal["base", "end_effector"] = (
+                    "base" if msg.frame == pp.TwistFrame.BASE else "end_effector"
+                )
                 twist = np.array(msg.twist)
                 self.backend.set_end_effector_velocity(twist, frame)
                 s.moving = bool(np.any(twist != 0.0))

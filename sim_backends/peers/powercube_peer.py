@@ -162,8 +162,8 @@ class PowerCubePeer:
                 self.counters["bad_frames"] += 1
                 log.debug("powercube peer: dropped a broadcast %s", type(msg).__name__)
                 return out
-            for module in self.modules.values():
-                self._simple(module, msg.cmd, t)
+            for each in self.modules.values():
+                self._simple(each, msg.cmd, t)
             return out + self._announce()
         module = self.modules.get(msg.module_id)
         if module is None:

@@ -277,7 +277,7 @@ class Scene:
     def _texture(self, image: NDArray[np.uint8]) -> int:
         path = self._workdir_path() / f"texture_{len(self._texture_ids)}.png"
         cv2.imwrite(str(path), image[:, :, ::-1] if image.ndim == 3 else image)
-        tex = p.loadTexture(str(path), physicsClientId=self.client)
+        tex = int(p.loadTexture(str(path), physicsClientId=self.client))  # pybullet is untyped
         self._texture_ids.append(tex)
         return tex
 
@@ -292,23 +292,25 @@ class Scene:
         }
         s = part.shape
         if isinstance(s, Box):
-            return p.createVisualShape(p.GEOM_BOX, halfExtents=list(s.half_extents), **kw)
+            return int(p.createVisualShape(p.GEOM_BOX, halfExtents=list(s.half_extents), **kw))
         if isinstance(s, Sphere):
-            return p.createVisualShape(p.GEOM_SPHERE, radius=s.radius, **kw)
+            return int(p.createVisualShape(p.GEOM_SPHERE, radius=s.radius, **kw))
         if isinstance(s, Cylinder):
-            return p.createVisualShape(p.GEOM_CYLINDER, radius=s.radius, length=s.length, **kw)
+            return int(p.createVisualShape(p.GEOM_CYLINDER, radius=s.radius, length=s.length, **kw))
         hx, hy = s.half_x, s.half_y
         verts = [[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]]
         uvs = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
         normals = [[0.0, 0.0, 1.0]] * 4
-        return p.createVisualShape(
-            p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], uvs=uvs, normals=normals, **kw
+        return int(
+            p.createVisualShape(
+                p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], uvs=uvs, normals=normals, **kw
+            )
         )
 
     def _create_body(self, parts: tuple[Part, ...], mat: Material, w_T_o: FloatArray) -> int:
         vis = [self._visual(part, mat) for part in parts]
         k = len(vis) - 1
-        body = p.createMultiBody(
+        body: int = p.createMultiBody(
             baseMass=0.0,
             baseCollisionShapeIndex=-1,
             baseVisualShapeIndex=vis[0],

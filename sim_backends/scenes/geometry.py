@@ -57,7 +57,7 @@ def quat_xyzw(r: ArrayLike) -> list[float]:
         s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
         w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
     q = np.array([x, y, z, w])
-    return (q / np.linalg.norm(q)).tolist()
+    return [float(c) for c in q / np.linalg.norm(q)]
 
 
 def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> FloatArray:

@@ -89,7 +89,7 @@ def sphere_motion(start: ArrayLike, kind: str, speed: float, span: float) -> Mot
         def linear(t: float) -> FloatArray:
             phase = (t % period) / period
             s = span * (2 * phase if phase < 0.5 else 2 - 2 * phase)  # triangle wave 0 -> span -> 0
-            return c0 + np.array([0.0, s, 0.0])
+            return c0 + np.array([0.0, s, 0.0], dtype=np.float64)
 
         return linear
     if kind == "circle":

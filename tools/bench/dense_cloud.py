@@ -26,7 +26,7 @@ def run(quick: bool = False) -> dict[str, object]:
     width, height = size.get("width", 320), size.get("height", 240)
     result: dict[str, object] = {"starts": starts, "resolution": f"{width}x{height}"}
     for preset in ("tuned",) if quick else ("tuned", "paper"):
-        params = CloudCheckParams(preset=preset, **size)  # type: ignore[arg-type]
+        params = CloudCheckParams(preset=preset, **size)
         rows = run_parallel(partial(run_cloud_start, params), range(starts))
         summary = sweep_summary(rows)
         for key in SUMMARY_FIELDS:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -109,7 +110,7 @@ def run(quick: bool = False) -> dict[str, object]:
     per_choice = {}
     for choice in InteractionMode:
         law = IbvsLaw(IbvsLaw.Params(depth=choice))
-        per_choice[choice.value] = _median_ms(lambda law=law: law.step(meas, ref), law_repeats)
+        per_choice[choice.value] = _median_ms(partial(law.step, meas, ref), law_repeats)
 
     frame = synthetic_frame(sc, sc.world_T_start_camera)
     tracker = MarkTracker(template=sc.paper_start_px)

@@ -57,12 +57,18 @@ def _frames(width: int, height: int, n: int) -> tuple[list[Any], np.ndarray]:
     )
     try:
         rig.activate()
+        from depthservo.sim_backends.cameras import SimKinect
+        from depthservo.sim_backends.wheeled_base import SimKurt2
+
         base, cam = rig["base"], rig["camera"]
+        assert isinstance(base, SimKurt2) and isinstance(cam, SimKinect)  # the backends above
+        mount = rig.config.devices["camera"].mount
+        assert mount is not None  # the camera is mounted on the base above
         frames = []
         for i in range(n):
             base.teleport(2.0 + 0.07 * i, 0.1 * math.sin(i / 7), math.radians(4.0 * math.sin(i / 5)))
             frames.append(cam.capture())
-        return frames, rig.config.devices["camera"].mount.transform.matrix()  # type: ignore[union-attr]
+        return frames, mount.transform.matrix()
     finally:
         rig.close()
 
@@ -109,6 +115,7 @@ def run(quick: bool = False) -> dict[str, object]:
     out["ukf_predict_us"], out["ukf_step_us"] = _ukf_us(300 if quick else 2000)
 
     from depthservo.tools.experiments.base import RunContext, experiment_for
+    from depthservo.tools.experiments.navigation.metrics import NavigationResult
 
     config = load_rig(CONFIG)
     if quick:
@@ -118,6 +125,7 @@ def run(quick: bool = False) -> dict[str, object]:
         config = parse_rig(data, "<bench>")
     experiment, _ = experiment_for(config, str(CONFIG))
     result = experiment.run(RunContext(config, str(CONFIG), None))
+    assert isinstance(result, NavigationResult)  # CONFIG runs the navigation experiment
     out["run_distance_m"] = result.distance_m
     out["run_frames"] = result.frames
     out["realtime_factor"] = result.realtime_factor

@@ -24,6 +24,7 @@ import numpy as np
 from depthservo.hal.drivers import pa10_auth as pa
 from depthservo.hal.drivers import pa10_protocol as pp
 from depthservo.hal.drivers.pa10_backend import ArmBackend
+from depthservo.hal.errors import ProtocolError
 from depthservo.hal.robot_models import pa10
 from depthservo.sim_backends.peers.kinematic_arm import KinematicArm
 from depthservo.sim_backends.peers.pa10_server import PA10BridgeServer
@@ -70,7 +71,7 @@ class _Client:
                 return None
             try:
                 pkt = self._decode(raw)
-            except pp.ProtocolError:
+            except ProtocolError:
                 continue
             if isinstance(pkt.message, pp.Ack) and pkt.message.seq == self.seq:
                 return time.perf_counter() - t0

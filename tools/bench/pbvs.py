@@ -169,12 +169,17 @@ def simulated_frames(count: int) -> list[DepthFrame]:
         rig = build_rig(parse_rig(data))
     except Exception:  # no pybullet or no simulated backends: the synthetic figures stand alone
         return []
+    from depthservo.sim_backends.cameras import SimToF
+    from depthservo.sim_backends.pantilt import SimPanTilt
+
     frames = []
     with rig:
+        pan_tilt, camera = rig["pan_tilt"], rig["camera"]
+        assert isinstance(pan_tilt, SimPanTilt) and isinstance(camera, SimToF)  # the backends above
         rng = np.random.default_rng(2)
         for i in range(count):
-            rig["pan_tilt"].teleport(np.radians([-19.0, -19.5]) + rng.uniform(-0.25, 0.25, 2))
-            frames.append(rig["camera"].capture(sequence=i))
+            pan_tilt.teleport(np.radians([-19.0, -19.5]) + rng.uniform(-0.25, 0.25, 2))
+            frames.append(camera.capture(sequence=i))
     return frames
 
 

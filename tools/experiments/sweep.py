@@ -233,7 +233,7 @@ def plot_basin(
     if with_component:
         keys.append(("initial_rotation_max_component_deg", "largest initial θu component (deg)"))
     fig, axes = new_figure(1, len(keys), 6.0 * len(keys), 5.6)
-    kinds = (
+    kinds: tuple[tuple[str, Callable[[Row], bool], str, str], ...] = (
         ("success", lambda r: bool(r.get("success")), "tab:green", "o"),
         ("failure, reported", lambda r: not r.get("success") and not r.get("converged"), "tab:red", "x"),
         ("false converged", lambda r: bool(r.get("false_converged")), "black", "*"),

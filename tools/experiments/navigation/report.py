@@ -118,12 +118,12 @@ def plot_figures(
     a = ax[0, 0]
     a.plot([r.truth[0] for r in rows], [r.truth[1] for r in rows], color="k", lw=2.0, label="ground truth")
     for m in result.methods:
-        err = result.end_error_m.get(m, math.nan)
+        end_err = result.end_error_m.get(m, math.nan)
         a.plot(
             [r.poses[m][0] for r in rows],
             [r.poses[m][1] for r in rows],
             lw=1.0,
-            label=f"{LABELS.get(m, m)} (end {err:.2f} m)",
+            label=f"{LABELS.get(m, m)} (end {end_err:.2f} m)",
         )
     a.plot([rows[0].truth[0]], [rows[0].truth[1]], "o", color="k")
     a.set_aspect("equal")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -26,6 +27,7 @@ from depthservo.estimation.paper_navigator import (
     FrameFeatures,
     FrameOutcome,
     FrameProcessor,
+    HeadingSource,
     InputSync,
     MotionStep,
     NavigatorSettings,
@@ -66,8 +68,12 @@ def _check_mount(config: RigConfig, camera: str, base: str, b_T_c: FloatArray, s
         log.warning("the navigator's camera_mount differs from the rig's mount of %s", camera)
 
 
+#: method -> where its paper navigator takes the heading from
+_HEADING_SOURCES: dict[str, HeadingSource] = {"full": "vp", "no_dvg": "none", "normals_dvg": "normals"}
+
+
 def make_methods(
-    names: list[str], settings: NavigatorSettings, b_T_c: FloatArray, inputs: InputSync
+    names: Sequence[str], settings: NavigatorSettings, b_T_c: FloatArray, inputs: InputSync
 ) -> dict[str, Method]:
     """The estimators of the run, created once the gyro bias is known."""
     bias = inputs.bias if inputs.bias is not None else np.zeros(3)
@@ -78,10 +84,9 @@ def make_methods(
             out[name] = EncoderOdometry()
         elif name == "encoders_imu":
             out[name] = Gyrodometry(bias)
-        elif name in ("full", "no_dvg", "normals_dvg"):
-            heading = {"full": "vp", "no_dvg": "none", "normals_dvg": "normals"}[name]
-            out[name] = PaperNavigator(  # type: ignore[arg-type]
-                settings, b_T_c, heading, icp=settings.use_icp, bias0=bias, bias_sigma0=sigma
+        elif name in _HEADING_SOURCES:
+            out[name] = PaperNavigator(
+                settings, b_T_c, _HEADING_SOURCES[name], icp=settings.use_icp, bias0=bias, bias_sigma0=sigma
             )
     return out
 
@@ -133,20 +138,13 @@ class NavigationExperiment:
         rig = build_rig(config, source=source)
         try:
             devices = role_devices(spec, config, rig.devices, source)
-            base = devices["base"]
+            base, imu, camera = devices["base"], devices["imu"], devices["camera"]
             if not isinstance(base, GroundTruth) or rig.resource(WORLD_RESOURCE) is None:
                 raise ConfigError(source, "simulation", "the navigation experiment drives a simulated base")
+            # role_devices checked each device against the kind of its role
+            assert isinstance(base, WheeledBase) and isinstance(imu, Imu) and isinstance(camera, DepthCamera)
             rig.activate()
-            result = self._drive(
-                rig,
-                devices["base"],
-                devices["imu"],
-                devices["camera"],
-                b_T_c,
-                b_R_imu,
-                settings,  # type: ignore[arg-type]
-                context,
-            )
+            result = self._drive(rig, base, imu, camera, b_T_c, b_R_imu, settings, context)
         finally:
             rig.close()
         result.wall_time_s = time.perf_counter() - wall0
