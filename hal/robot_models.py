@@ -27,13 +27,15 @@ name                      dof   source of the geometry
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from depthservo.hal.kinematics import DHChain, DHJoint, FloatArray, translation_z
+from depthservo.hal.kinematics import DHChain, DHJoint, translation_z
+from depthservo.hal.types import FloatArray
 
 DEG = math.pi / 180.0
 
@@ -82,9 +84,9 @@ ACCELERATION_LIMITS: dict[str, tuple[float, ...]] = {
 def _build_chain(
     name: str,
     rows: Sequence[DHRow],
-    q_min: Sequence[float],
-    q_max: Sequence[float],
-    qd_max: Sequence[float],
+    q_min: FloatArray,
+    q_max: FloatArray,
+    qd_max: FloatArray,
     base_T_0: ArrayLike | None,
     n_T_flange: ArrayLike | None,
 ) -> DHChain:
@@ -508,8 +510,22 @@ def pa10(
     )
 
 
+class ModelFactory(Protocol):
+    """A robot model function: the chain, with optional keyword overrides of its limits and ends."""
+
+    def __call__(
+        self,
+        *,
+        q_min: ArrayLike | None = None,
+        q_max: ArrayLike | None = None,
+        qd_max: ArrayLike | None = None,
+        base_T_0: ArrayLike | None = None,
+        n_T_flange: ArrayLike | None = None,
+    ) -> DHChain: ...
+
+
 #: Model name -> factory with default parameters.
-MODELS: dict[str, Callable[[], DHChain]] = {
+MODELS: dict[str, ModelFactory] = {
     "viper650": viper650,
     "viper850": viper850,
     "wam4": wam4,
