@@ -45,9 +45,9 @@ pytestmark = pytest.mark.hil
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 #: Server heartbeat timeout and client state timeout of the functional tests (a loaded machine
-#: stalls threads, sometimes for hundreds of ms); the exact 75 ms / 100 ms rules are tested in
+#: stalls threads, at times for over a second); the exact 75 ms / 100 ms rules are tested in
 #: lockstep below.
-SLACK_S = 1.0
+SLACK_S = 3.0
 #: Deadline of condition waits in wall time (s): generous, a loaded 2-core machine stalls threads.
 DEADLINE_S = 10.0
 WALL = Timing()  # wall time: waits on conditions
