@@ -747,6 +747,7 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
         super().__init__(name, clock)
         self._init_remote(link, info)
         self._intrinsics = self._parse_intrinsics(info)
+        self._decoder = wire.DepthFrameDecoder(self.max_frame_bytes, link.params.writable_frames, name)
         self._frame = _Latest()
         self._returned = 0
         link.subscribe("depth", self._on_frame, lambda: self.max_frame_bytes, self._on_oversize)
@@ -769,6 +770,7 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     def _on_back(self) -> None:
         super()._on_back()
         self._intrinsics = self._parse_intrinsics(self.info)
+        self._decoder = wire.DepthFrameDecoder(self.max_frame_bytes, self.link.params.writable_frames, self.name)
 
     def _on_lost(self) -> None:
         super()._on_lost()
@@ -782,6 +784,12 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     @property
     def rate_hz(self) -> float:
         return float(self.info.get("rate_hz", 30.0))
+
+    @property
+    def registered_depth(self) -> bool:
+        """The served camera's capability (its ``info``): False when the server does not say, so a
+        law that reads depth at colour pixels is refused rather than fed misregistered depth."""
+        return self.info.get("registered_depth") is True
 
     @property
     def max_frame_bytes(self) -> int:
@@ -817,14 +825,7 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
             if payload is None:  # count > returned implies a payload; never here
                 continue
             try:
-                msg = wire.decode(
-                    payload,
-                    max_size=self.max_frame_bytes,
-                    kinds=frozenset({Kind.DEPTH_FRAME}),
-                    copy=self.link.params.writable_frames,
-                    source=self.name,
-                )
-                frame = wire.decode_depth_frame(msg, self.name)
+                frame = self._decoder.decode(payload)
             except ProtocolError as exc:
                 self.count("bad_frames")
                 log.warning("%s: bad frame dropped: %s", self.name, exc)

@@ -4,12 +4,26 @@ Zenoh's access control (built in :mod:`depthservo.hal.transport.session`) drops,
 layer and silently, what sessions that are not allowed send. This module is the second layer, in
 the application, end to end through routers, which can count and log what it refuses. Every
 signed message carries a trailer that names its sender and proves it knows that user's Zenoh
-password (version 2)::
+password (version 3)::
 
     user length u8 | user (UTF-8) | signer epoch 8 | counter u64 | wall time f64 | receiver epoch 8 | mac 16
 
-    mac   = HMAC-SHA256(k_user, signed bytes | trailer up to the mac | key expr)[:16]
+    tail   = the trailer up to the mac
     k_user = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
+    k_msg  = HMAC-SHA256(k_user, "depthservo/payload/v3" 0x00 | tail | key expr)
+    tag_i  = GMAC-AES-256(k_msg, nonce i, part i)       for the signed parts 0, 1, ... (all their bytes)
+    mac    = HMAC-SHA256(k_user, "depthservo/mac/v3" 0x00 | tail | len(key expr) u16 | key expr
+                         | n u8 | (len(part i) u64 | tag_i) for each part)[:16]
+
+Why two layers: HMAC-SHA256 over a 300 KB depth frame costs about 0.3 ms on each side (SHA-256
+runs near 1 GB/s), GMAC (GHASH with carry-less multiplication, NIST SP 800-38D) about 20 us. GMAC
+is a Carter-Wegman MAC: secure (forgery probability about len/16 * 2^-128) as long as a key and
+nonce pair is never reused, which holds because ``k_msg`` is a pseudo-random function of the
+trailer, and the trailer is unique to every message (the signer's random epoch, its per-key
+counter, the key expression in the derivation). So every byte of every part is authenticated under
+a key only the password's holders can derive; the outer HMAC binds the tags to the sender, the
+epochs, the counter, the time and the key expression, and the lengths make the input unambiguous.
+A wrong k_msg (a forged or altered trailer) gives wrong tags, so the outer mac fails.
 
 * Commands, lifecycle and controller queries, and query replies carry it inside the message (wire
   flag ``FLAG_SIGNED``; the signed bytes are the message before it). Published samples (joint
@@ -44,6 +58,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+
 from depthservo.hal.errors import ConfigError, DeviceError
 from depthservo.hal.transport.wire import FLAG_SIGNED, Message
 
@@ -54,6 +70,12 @@ EPOCH_SIZE = 8
 NO_EPOCH = bytes(EPOCH_SIZE)
 _TAIL = struct.Struct("<8sQd8s")
 _CONTEXT = b"depthservo/command/v1"
+_PAYLOAD_CONTEXT = b"depthservo/payload/v3\0"
+_MAC_CONTEXT = b"depthservo/mac/v3\0"
+_PART_LEN = struct.Struct("<Q")
+_KEY_LEN = struct.Struct("<H")
+_MAX_PARTS = 8
+_NONCES = [i.to_bytes(12, "little") for i in range(_MAX_PARTS)]
 _MAX_STREAMS = 1024
 Buffer = bytes | bytearray | memoryview
 
@@ -68,6 +90,24 @@ class WrongEpoch(AccessDenied):
 
 def _key(user: str, password: str) -> bytes:
     return hashlib.sha256(_CONTEXT + b"\0" + user.encode() + b"\0" + password.encode()).digest()
+
+
+def _mac(k_user: bytes, signed: Sequence[Buffer], tail: bytes | memoryview, key_expr: str) -> bytes:
+    """The trailer's mac (module docstring): GMAC tags of the signed parts under a per-message key,
+    bound by HMAC-SHA256 to the trailer and the key expression."""
+    if len(signed) > _MAX_PARTS:
+        raise ValueError(f"at most {_MAX_PARTS} signed parts")
+    key = key_expr.encode()
+    gmac = AESGCM(hmac.digest(k_user, _PAYLOAD_CONTEXT + bytes(tail) + key, "sha256"))
+    h = hmac.new(k_user, _MAC_CONTEXT, hashlib.sha256)
+    h.update(tail)
+    h.update(_KEY_LEN.pack(len(key)))
+    h.update(key)
+    h.update(bytes([len(signed)]))
+    for i, part in enumerate(signed):
+        h.update(_PART_LEN.pack(memoryview(part).nbytes))
+        h.update(gmac.encrypt(_NONCES[i], b"", part))  # no plaintext: the tag over ``part`` as AAD
+    return h.digest()[:MAC_SIZE]
 
 
 def new_epoch() -> bytes:
@@ -133,12 +173,7 @@ class Signer:
             self._counters[key_expr] = counter = self._counters.get(key_expr, 0) + 1
         stamp = _TAIL.pack(self.epoch, counter, time.time(), receiver_epoch)
         tail = bytes([len(self._user)]) + self._user + stamp
-        h = hmac.new(self._key, digestmod=hashlib.sha256)
-        for part in signed:
-            h.update(part)
-        h.update(tail)
-        h.update(key_expr.encode())
-        return tail + h.digest()[:MAC_SIZE]
+        return tail + _mac(self._key, signed, tail, key_expr)
 
     def sign(self, message: bytearray, key_expr: str, receiver_epoch: bytes = NO_EPOCH) -> bytearray:
         """Set the signed flag and append the trailer (in place; returns ``message``): commands,
@@ -189,12 +224,7 @@ class _Checker:
         if user not in self.allowed:  # before the mac: refusing costs nothing
             allowed = ", ".join(sorted(self.allowed))
             raise AccessDenied(source, f"sender {user!r} may not {self.role} (allowed: {allowed})")
-        h = hmac.new(key, digestmod=hashlib.sha256)
-        for part in signed:
-            h.update(part)
-        h.update(tr[: 1 + n + _TAIL.size])
-        h.update(key_expr.encode())
-        if not hmac.compare_digest(h.digest()[:MAC_SIZE], tr[-MAC_SIZE:]):
+        if not hmac.compare_digest(_mac(key, signed, tr[: 1 + n + _TAIL.size], key_expr), tr[-MAC_SIZE:]):
             raise AccessDenied(source, f"bad signature for sender {user!r}")
         epoch, counter, sent, for_epoch = _TAIL.unpack_from(tr, 1 + n)
         if receiver_epoch is not None and for_epoch != receiver_epoch:

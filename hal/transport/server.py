@@ -78,8 +78,9 @@ _OUTBOX = 4
 class Outbox:
     """A bounded queue of (publisher, payload) sent by one thread; overruns drop the oldest.
 
-    A payload is bytes, or a :class:`DepthFrame` that the outbox thread encodes into a buffer it
-    reuses for every frame of that publisher (Zenoh copies the payload during ``put``). With a
+    A payload is bytes, or a :class:`DepthFrame` that the outbox thread encodes with the
+    publisher's :class:`depthservo.hal.transport.wire.DepthFrameEncoder` (the layout declared once,
+    one buffer reused for every frame: Zenoh copies the payload during ``put``). With a
     ``signer`` every sample carries its signature trailer as the Zenoh attachment, computed over the
     buffer where it lies.
     """
@@ -91,7 +92,7 @@ class Outbox:
         self._on_overrun = on_overrun
         self._signer = signer
         self._keys: dict[int, str] = {}
-        self._buffers: dict[int, bytearray] = {}
+        self._encoders: dict[int, wire.DepthFrameEncoder] = {}
         self._thread = threading.Thread(target=self._run, name=f"outbox-{name}", daemon=True)
         self._thread.start()
 
@@ -116,9 +117,10 @@ class Outbox:
             try:
                 data: bytes | bytearray
                 if isinstance(payload, DepthFrame):
-                    buf = wire.encode_depth_frame(payload, self._buffers.get(id(pub)))
-                    self._buffers[id(pub)] = buf
-                    data = buf
+                    encoder = self._encoders.get(id(pub))
+                    if encoder is None:
+                        encoder = self._encoders[id(pub)] = wire.DepthFrameEncoder()
+                    data = encoder.encode(payload)
                 else:
                     data = payload
                 if self._signer is None:
@@ -182,6 +184,7 @@ def describe(device: Device, backend: str = "", rig: str = "") -> dict[str, Any]
             "distortion": list(k.distortion),
         }
         info["rate_hz"] = float(device.rate_hz)
+        info["registered_depth"] = bool(device.registered_depth)
     if isinstance(device, MotionDevice):
         info["watchdog_timeout_s"] = device.watchdog.timeout
     if isinstance(device, JointVelocityDevice):

@@ -27,6 +27,7 @@ A message has at most one array per role; which roles a kind needs is in :data:`
 
 from __future__ import annotations
 
+import copy as copy_module
 import json
 import math
 import re
@@ -479,6 +480,119 @@ def decode_depth_frame(msg: Message, source: str = "wire") -> DepthFrame:
         )
     except ValueError as exc:  # ValidationError is a ValueError
         raise ProtocolError(source, f"invalid depth frame: {exc}") from None
+
+
+class DepthFrameEncoder:
+    """Encodes the frames of one stream into one reused buffer: the layout is declared once.
+
+    The first frame (and any frame whose intrinsics, frame id or optional arrays change) goes
+    through :func:`encode_depth_frame` into a fresh buffer; every later frame only writes its
+    sequence and stamp into the header and copies its arrays into views of that buffer, one
+    ``np.copyto`` each. The returned buffer is overwritten by the next ``encode``: hand it to
+    something that copies it (Zenoh's ``put`` does) before encoding the next frame.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple[Any, ...] | None = None
+        self._buf = bytearray()
+        self._views: list[tuple[str, NDArray[Any]]] = []
+
+    def encode(self, frame: DepthFrame) -> bytearray:
+        k = self._key
+        if (
+            k is None
+            or (frame.intrinsics is not k[0] and frame.intrinsics != k[0])
+            or frame.frame_id != k[1]
+            or (frame.amplitude is None) != k[2]
+            or (frame.color is None) != k[3]
+        ):
+            self._declare(frame, (frame.intrinsics, frame.frame_id, frame.amplitude is None, frame.color is None))
+            return self._buf
+        _SEQ_STAMP.pack_into(self._buf, 8, frame.sequence, frame.timestamp)
+        for name, view in self._views:
+            np.copyto(view, getattr(frame, name), casting="equiv")
+        return self._buf
+
+    def _declare(self, frame: DepthFrame, key: tuple[Any, ...]) -> None:
+        self._key = None
+        self._buf = encode_depth_frame(frame)  # a fresh buffer: views of the old one may live on
+        msg = decode(self._buf)  # views into the writable buffer, in the roles' order
+        self._views = [
+            (name, msg.arrays[role])
+            for name, role in (("depth", Role.DEPTH), ("amplitude", Role.AMPLITUDE), ("color", Role.COLOR))
+            if role in msg.arrays
+        ]
+        self._key = key
+
+
+class DepthFrameDecoder:
+    """Decodes the depth frames of one stream, the layout validated once.
+
+    The first frame is parsed and checked in full by :func:`decode` and :func:`decode_depth_frame`;
+    a later frame of the same size whose bytes are identical outside the sequence and the stamp
+    (header, frame id, array descriptors and intrinsics: the whole layout, compared byte for byte)
+    reuses that result: per frame, three comparisons, one unpack, and views of ``data`` set on a
+    copy of the first frame (whose checks in ``DepthFrame`` passed for this very layout; only the
+    array contents, the sequence and the stamp differ, and the stamp is checked). Anything else
+    takes the full path again, so what is accepted is exactly what :func:`decode` accepts.
+    """
+
+    def __init__(self, max_size: int = DEFAULT_MAX_SIZE, copy: bool = False, source: str = "wire") -> None:
+        self.max_size = max_size
+        self.copy = copy
+        self.source = source
+        #: (size, bytes before the sequence, (layout bytes after the stamp, their end), intrinsics
+        #: slice, intrinsics bytes, the first frame, array slots (attribute, dtype, offset, shape))
+        self._cached: tuple[Any, ...] | None = None
+
+    def decode(self, data: bytes) -> DepthFrame:
+        c = self._cached
+        if (
+            c is not None
+            and len(data) == c[0]
+            and data[:8] == c[1]
+            and data[24 : c[2][1]] == c[2][0]
+            and data[c[3]] == c[4]
+        ):
+            seq, stamp = _SEQ_STAMP.unpack_from(data, 8)
+            if not math.isfinite(stamp):
+                raise ProtocolError(self.source, "stamp is not finite")
+            frame = copy_module.copy(c[5])  # the first frame: its intrinsics, frame id, checks passed
+            for name, dt, offset, shape in c[6]:
+                arr = np.ndarray(shape, dt, data, offset)  # read-only: ``data`` is bytes
+                object.__setattr__(frame, name, arr.copy() if self.copy else arr)
+            object.__setattr__(frame, "timestamp", stamp)
+            object.__setattr__(frame, "sequence", seq)
+            return frame
+        return self._full(data)
+
+    def _full(self, data: bytes) -> DepthFrame:
+        msg = decode(
+            data, max_size=self.max_size, kinds=frozenset({Kind.DEPTH_FRAME}), copy=self.copy, source=self.source
+        )
+        frame = decode_depth_frame(msg, self.source)
+        self._cached = None
+        if msg.flags:
+            return frame  # a trailer inside the message: not a published sample's layout
+        _, _, _, _, n_arrays, fid_len, *_ = HEADER.unpack_from(data)
+        pos = HEADER_SIZE + fid_len
+        for _ in range(n_arrays):
+            pos += DESCRIPTOR.size + 4 * data[pos + 1]
+        slots = []
+        offset, k_slice = pos, slice(0, 0)
+        names = {Role.DEPTH: "depth", Role.AMPLITUDE: "amplitude", Role.COLOR: "color"}
+        for role, arr in msg.arrays.items():  # in the message's order
+            nbytes = arr.size * arr.dtype.itemsize
+            if role == Role.INTRINSICS:
+                k_slice = slice(offset, offset + nbytes)
+            else:
+                slots.append((names[role], arr.dtype, offset, arr.shape))
+            offset += nbytes
+        if not isinstance(data, bytes):
+            return frame  # views of a mutable buffer: not a stream's sample, nothing to reuse
+        self._cached = (len(data), bytes(data[:8]), (bytes(data[24:pos]), pos), k_slice, bytes(data[k_slice]),
+                        frame, slots)
+        return frame
 
 
 def encode_joint_state(state: JointState, sequence: int = 0) -> bytearray:

@@ -113,6 +113,8 @@ class FakeCamera(DepthCamera):
         gain: float = Field(0.5, description="depth change per radian of joint 1 (m/rad)")
         arm: str | None = Field(None, description="the fake arm whose joint 1 moves the plane")
         rate_hz: float = Field(30.0, gt=0)
+        registered: bool = Field(True, description="depth registered to the colour image (the capability)")
+        color: bool = Field(False, description="also a colour image: a red left half, a blue right half")
 
     def __init__(self, name: str, params: Params, clock: Any, arm: FakeArm | None) -> None:
         super().__init__(name, clock)
@@ -138,6 +140,10 @@ class FakeCamera(DepthCamera):
     def rate_hz(self) -> float:
         return self.params.rate_hz
 
+    @property
+    def registered_depth(self) -> bool:
+        return self.params.registered
+
     def _read_frame(self, timeout: float | None) -> DepthFrame:
         now = self.clock.now()
         k = int(now * self.params.rate_hz + 1e-6)
@@ -149,7 +155,12 @@ class FakeCamera(DepthCamera):
         depth = np.full(self._intr.shape, max(z, 0.05), dtype=np.float32)
         self._seq += 1
         self._last_k = k
-        self._last = DepthFrame(depth, self._intr, now, "camera", self._seq)
+        color = None
+        if self.params.color:
+            color = np.zeros((*self._intr.shape, 3), np.uint8)
+            color[:, : self._intr.width // 2, 0] = 255
+            color[:, self._intr.width // 2 :, 2] = 255
+        self._last = DepthFrame(depth, self._intr, now, "camera", self._seq, color=color)
         return self._last
 
 

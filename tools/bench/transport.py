@@ -89,14 +89,14 @@ def publish(port: int, n_paced: int, n_flood: int) -> None:
         clock = WallClock()
         clock.sleep_until(clock.now() + 0.3)  # let the subscriptions propagate
 
-        buffers: dict[str, bytearray | None] = {k: None for k in KEYS}
+        encoders = {k: wire.DepthFrameEncoder() for k in KEYS}  # one per stream, as the server's outbox
         signer = Signer(BENCH_USER, BENCH_PASSWORD)
 
         def send_wire(key: str, seq: int) -> None:
-            # as the device server does: a fresh DepthFrame, encoded into a reused buffer (signed,
+            # as the device server does: a fresh DepthFrame, encoded into its stream's buffer (signed,
             # under access rules: the trailer as the attachment, computed where the buffer lies)
             frame = DepthFrame(depth, intr, time.monotonic(), "camera", seq)
-            buffers[key] = out = wire.encode_depth_frame(frame, buffers[key])
+            out = encoders[key].encode(frame)
             if key.startswith("signed"):
                 pubs[key].put(out, attachment=signer.attachment(out, KEYS[key]))
             else:
@@ -139,6 +139,7 @@ class _Collector:
         self.seqs: dict[str, set[int]] = {k: set() for k in KEYS}
         self.bad = 0
         self.check = PublishedCheck({BENCH_USER: BENCH_PASSWORD}, [BENCH_USER])
+        self.decoders = {k: wire.DepthFrameDecoder() for k in KEYS}  # one per stream, as the proxy
 
     def wire_cb(self, name: str) -> Any:
         def cb(sample: zenoh.Sample) -> None:
@@ -147,8 +148,7 @@ class _Collector:
                 if name.startswith("signed"):  # as a proxy under access rules checks it
                     att = sample.attachment
                     self.check.sample(payload, att.to_bytes() if att else None, KEYS[name], "bench", None)
-                msg = wire.decode(payload)  # read-only views, as the proxy
-                frame = wire.decode_depth_frame(msg)
+                frame = self.decoders[name].decode(payload)  # read-only views, as the proxy
             except Exception:
                 with self.lock:
                     self.bad += 1
