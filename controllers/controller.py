@@ -140,7 +140,7 @@ def check_registered_depth(device: Device, controller: str, role: str, source: s
             source, f"devices.{device.name}.params",
             f"controller {controller} reads depth at colour pixels but camera {device.name!r} gives depth "
             "not registered to colour (role " + role + "); register it: kinect.freenect depth_format: "
-            "registered (or a registration calibration), sim.kinect registered: true (for zenoh.depth_camera: "
+            "registered (or a registration calibration), sim.kinect registered: true (zenoh.depth_camera: "
             "on the server, which announces it in its info)",
         )
 

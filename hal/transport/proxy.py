@@ -770,7 +770,9 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     def _on_back(self) -> None:
         super()._on_back()
         self._intrinsics = self._parse_intrinsics(self.info)
-        self._decoder = wire.DepthFrameDecoder(self.max_frame_bytes, self.link.params.writable_frames, self.name)
+        self._decoder = wire.DepthFrameDecoder(
+            self.max_frame_bytes, self.link.params.writable_frames, self.name
+        )
 
     def _on_lost(self) -> None:
         super()._on_lost()

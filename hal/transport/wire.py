@@ -506,7 +506,8 @@ class DepthFrameEncoder:
             or (frame.amplitude is None) != k[2]
             or (frame.color is None) != k[3]
         ):
-            self._declare(frame, (frame.intrinsics, frame.frame_id, frame.amplitude is None, frame.color is None))
+            key = (frame.intrinsics, frame.frame_id, frame.amplitude is None, frame.color is None)
+            self._declare(frame, key)
             return self._buf
         _SEQ_STAMP.pack_into(self._buf, 8, frame.sequence, frame.timestamp)
         for name, view in self._views:
@@ -523,6 +524,9 @@ class DepthFrameEncoder:
             if role in msg.arrays
         ]
         self._key = key
+
+
+_DEPTH_KINDS = frozenset({Kind.DEPTH_FRAME})
 
 
 class DepthFrameDecoder:
@@ -567,9 +571,7 @@ class DepthFrameDecoder:
         return self._full(data)
 
     def _full(self, data: bytes) -> DepthFrame:
-        msg = decode(
-            data, max_size=self.max_size, kinds=frozenset({Kind.DEPTH_FRAME}), copy=self.copy, source=self.source
-        )
+        msg = decode(data, max_size=self.max_size, kinds=_DEPTH_KINDS, copy=self.copy, source=self.source)
         frame = decode_depth_frame(msg, self.source)
         self._cached = None
         if msg.flags:
@@ -590,8 +592,8 @@ class DepthFrameDecoder:
             offset += nbytes
         if not isinstance(data, bytes):
             return frame  # views of a mutable buffer: not a stream's sample, nothing to reuse
-        self._cached = (len(data), bytes(data[:8]), (bytes(data[24:pos]), pos), k_slice, bytes(data[k_slice]),
-                        frame, slots)
+        layout = (bytes(data[24:pos]), pos)
+        self._cached = (len(data), bytes(data[:8]), layout, k_slice, bytes(data[k_slice]), frame, slots)
         return frame
 
 

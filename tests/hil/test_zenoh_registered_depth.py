@@ -67,7 +67,7 @@ def test_colour_pixel_laws_get_registered_depth_over_zenoh(served: dict[str, Any
         spec = controller_spec(config, str(path))
         roles = role_devices(spec, config, rig.devices, str(path))  # built: the camera is registered
         assert roles["camera"] is cam
-        with pytest.raises(ConfigError, match="raw_camera.*not registered to colour"):
+        with pytest.raises(ConfigError, match=r"raw_camera.*not registered to colour"):
             role_devices(spec, config.model_copy(update={"controller": config.controller.model_copy(
                 update={"devices": {"camera": "raw_camera", "arm": "arm"}})}), rig.devices, str(path))
         # depth and colour of one frame arrive together: the colour pixel (u, v) has its depth

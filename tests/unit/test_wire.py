@@ -221,3 +221,39 @@ def test_key_layout_rejects_wildcards() -> None:
             DeviceKeys("lab", bad)
     with pytest.raises(ConfigError):
         DeviceKeys("lab/**", "arm")
+
+
+def test_the_stream_codec_declares_the_layout_once_and_accepts_what_decode_accepts() -> None:
+    enc, dec = wire.DepthFrameEncoder(), wire.DepthFrameDecoder(copy=False)
+    rng = np.random.default_rng(2)
+    color = np.zeros((*INTR.shape, 3), np.uint8)
+    for i, kw in enumerate([{}, {}, {"color": color}, {"color": color}, {}]):
+        depth = rng.uniform(0.5, 4.0, INTR.shape).astype(np.float32)
+        frame = DepthFrame(depth, INTR, 1.0 + i, "cam", i, **kw)  # type: ignore[arg-type]
+        data = bytes(enc.encode(frame))
+        assert data == bytes(wire.encode_depth_frame(frame))  # byte for byte the wire format
+        for _ in range(2):  # the first of a layout parsed in full, the next from the cached layout
+            out = dec.decode(data)
+            np.testing.assert_array_equal(out.depth, frame.depth)
+            assert (out.timestamp, out.sequence, out.frame_id, out.intrinsics) == (1.0 + i, i, "cam", INTR)
+            assert (out.color is None) == ("color" not in kw) and not out.depth.flags.writeable
+    # a cached layout never lets a changed one through: each alteration takes the full checks
+    good = bytes(enc.encode(_frame()))
+    dec.decode(good)
+    bad_stamp = bytearray(good)
+    struct.pack_into("<d", bad_stamp, 16, float("nan"))
+    bad_dtype = bytearray(good)
+    bad_dtype[wire.HEADER_SIZE + len("kinect_depth")] = 2  # depth declared float64
+    bad_kind = bytearray(good)
+    bad_kind[3] = int(Kind.JSON)
+    for bad, why in [(bad_stamp, "stamp"), (bad_dtype, "DEPTH"), (bad_kind, "unexpected message kind"),
+                     (bytearray(good[:-1]), "payload")]:
+        with pytest.raises(ProtocolError, match=why):
+            dec.decode(bytes(bad))
+    intr2 = bytearray(good)
+    struct.pack_into("<d", intr2, len(good) - 6 * 8, 99.0)  # another fx: a new layout, parsed in full
+    assert dec.decode(bytes(intr2)).intrinsics.fx == 99.0
+    assert dec.decode(good).intrinsics == INTR
+    writable = wire.DepthFrameDecoder(copy=True)
+    for _ in range(2):
+        assert writable.decode(good).depth.flags.writeable

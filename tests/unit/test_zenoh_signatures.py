@@ -224,3 +224,29 @@ def _state(q: list[float]) -> Any:
     from depthservo.hal.types import JointState
 
     return JointState(np.array(q), np.zeros(len(q)), 0.0)
+
+
+def test_a_frame_signature_covers_every_payload_byte_and_the_trailer() -> None:
+    """Signatures v3 (GMAC tags under a per-message key, bound by HMAC): altering any one byte of a
+    300 kB frame, first, last or anywhere between, or any byte of the trailer, is refused."""
+    device = Signer("device", "d-pw")
+    check = PublishedCheck(USERS, ["device"])
+    key = "rig/cam/depth"
+    text = np.arange(300_001, dtype=np.uint64).astype(np.uint8)
+    frame = bytes(wire.encode(Kind.JSON, {wire.Role.TEXT: text}))
+    rng = np.random.default_rng(3)
+    for pos in [0, 1, 4, len(frame) // 2, len(frame) - 17, len(frame) - 1, *rng.integers(0, len(frame), 8)]:
+        att = device.attachment(frame, key)
+        altered = bytearray(frame)
+        altered[pos] ^= 0x01
+        with pytest.raises(AccessDenied, match="bad signature"):
+            check.sample(bytes(altered), att, key, "proxy", device.epoch)
+    with pytest.raises(AccessDenied, match="bad signature"):  # one byte less: not the signed length
+        check.sample(frame[:-1], device.attachment(frame, key), key, "proxy", device.epoch)
+    att = device.attachment(frame, key)
+    for pos in range(1 + len("device"), len(att)):  # epochs, counter, time, mac
+        forged = bytearray(att)
+        forged[pos] ^= 0x80
+        with pytest.raises(AccessDenied):
+            check.sample(frame, bytes(forged), key, "proxy", device.epoch)
+    check.sample(frame, att, key, "proxy", device.epoch)  # the genuine one still passes
