@@ -27,7 +27,6 @@ A message has at most one array per role; which roles a kind needs is in :data:`
 
 from __future__ import annotations
 
-import copy as copy_module
 import json
 import math
 import re
@@ -487,15 +486,16 @@ class DepthFrameEncoder:
 
     The first frame (and any frame whose intrinsics, frame id or optional arrays change) goes
     through :func:`encode_depth_frame` into a fresh buffer; every later frame only writes its
-    sequence and stamp into the header and copies its arrays into views of that buffer, one
-    ``np.copyto`` each. The returned buffer is overwritten by the next ``encode``: hand it to
+    sequence and stamp into the header and copies its arrays into their places in that buffer, one
+    ``memcpy`` each. The returned buffer is overwritten by the next ``encode``: hand it to
     something that copies it (Zenoh's ``put`` does) before encoding the next frame.
     """
 
     def __init__(self) -> None:
         self._key: tuple[Any, ...] | None = None
         self._buf = bytearray()
-        self._views: list[tuple[str, NDArray[Any]]] = []
+        #: (DepthFrame attribute, wire dtype, its bytes in the buffer) of every image array
+        self._views: list[tuple[str, np.dtype[Any], memoryview]] = []
 
     def encode(self, frame: DepthFrame) -> bytearray:
         k = self._key
@@ -510,19 +510,26 @@ class DepthFrameEncoder:
             self._declare(frame, key)
             return self._buf
         _SEQ_STAMP.pack_into(self._buf, 8, frame.sequence, frame.timestamp)
-        for name, view in self._views:
-            np.copyto(view, getattr(frame, name), casting="equiv")
+        for name, dtype, region in self._views:
+            arr = getattr(frame, name)
+            if arr.dtype == dtype and arr.flags.c_contiguous:
+                region[:] = arr.data.cast("B")  # one memcpy in the interpreter's core
+            else:
+                region[:] = np.ascontiguousarray(arr, dtype).data.cast("B")
         return self._buf
 
     def _declare(self, frame: DepthFrame, key: tuple[Any, ...]) -> None:
         self._key = None
         self._buf = encode_depth_frame(frame)  # a fresh buffer: views of the old one may live on
-        msg = decode(self._buf)  # views into the writable buffer, in the roles' order
-        self._views = [
-            (name, msg.arrays[role])
-            for name, role in (("depth", Role.DEPTH), ("amplitude", Role.AMPLITUDE), ("color", Role.COLOR))
-            if role in msg.arrays
-        ]
+        msg = decode(bytes(self._buf))  # the arrays' places, in the roles' order
+        mv = memoryview(self._buf)
+        pos = len(self._buf) - sum(a.nbytes for a in msg.arrays.values())
+        self._views = []
+        for role, arr in msg.arrays.items():
+            name = {Role.DEPTH: "depth", Role.AMPLITUDE: "amplitude", Role.COLOR: "color"}.get(role)
+            if name is not None:
+                self._views.append((name, arr.dtype, mv[pos : pos + arr.nbytes]))
+            pos += arr.nbytes
         self._key = key
 
 
@@ -535,8 +542,8 @@ class DepthFrameDecoder:
     The first frame is parsed and checked in full by :func:`decode` and :func:`decode_depth_frame`;
     a later frame of the same size whose bytes are identical outside the sequence and the stamp
     (header, frame id, array descriptors and intrinsics: the whole layout, compared byte for byte)
-    reuses that result: per frame, three comparisons, one unpack, and views of ``data`` set on a
-    copy of the first frame (whose checks in ``DepthFrame`` passed for this very layout; only the
+    reuses that result: per frame, three comparisons, one unpack, and views of ``data`` in a
+    frame with the first frame's fields (whose checks in ``DepthFrame`` passed for this layout; only the
     array contents, the sequence and the stamp differ, and the stamp is checked). Anything else
     takes the full path again, so what is accepted is exactly what :func:`decode` accepts.
     """
@@ -546,7 +553,7 @@ class DepthFrameDecoder:
         self.copy = copy
         self.source = source
         #: (size, bytes before the sequence, (layout bytes after the stamp, their end), intrinsics
-        #: slice, intrinsics bytes, the first frame, array slots (attribute, dtype, offset, shape))
+        #: slice, intrinsics bytes, the first frame's fields, array slots (attribute, dtype, offset, shape))
         self._cached: tuple[Any, ...] | None = None
 
     def decode(self, data: bytes) -> DepthFrame:
@@ -561,12 +568,15 @@ class DepthFrameDecoder:
             seq, stamp = _SEQ_STAMP.unpack_from(data, 8)
             if not math.isfinite(stamp):
                 raise ProtocolError(self.source, "stamp is not finite")
-            frame = copy_module.copy(c[5])  # the first frame: its intrinsics, frame id, checks passed
+            # the first frame's fields (intrinsics, frame id; its checks passed for this layout) with
+            # this frame's arrays, stamp and sequence
+            fields = dict(c[5])
+            fields["timestamp"], fields["sequence"] = stamp, seq
             for name, dt, offset, shape in c[6]:
                 arr = np.ndarray(shape, dt, data, offset)  # read-only: ``data`` is bytes
-                object.__setattr__(frame, name, arr.copy() if self.copy else arr)
-            object.__setattr__(frame, "timestamp", stamp)
-            object.__setattr__(frame, "sequence", seq)
+                fields[name] = arr.copy() if self.copy else arr
+            frame = object.__new__(DepthFrame)
+            frame.__dict__.update(fields)
             return frame
         return self._full(data)
 
@@ -593,7 +603,8 @@ class DepthFrameDecoder:
         if not isinstance(data, bytes):
             return frame  # views of a mutable buffer: not a stream's sample, nothing to reuse
         layout = (bytes(data[24:pos]), pos)
-        self._cached = (len(data), bytes(data[:8]), layout, k_slice, bytes(data[k_slice]), frame, slots)
+        fields = dict(frame.__dict__)
+        self._cached = (len(data), bytes(data[:8]), layout, k_slice, bytes(data[k_slice]), fields, slots)
         return frame
 
 
