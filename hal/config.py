@@ -183,6 +183,12 @@ class TransportConfig(Strict):
     auth: ZenohAuthConfig | None = None
     tls: ZenohTlsConfig | None = None
     access_control: dict[str, Any] | None = None
+    #: Zenoh's shared memory between the processes of one host (frames copied into a shared pool
+    #: instead of through the loopback socket). Off by default: with it, every process that
+    #: receives keeps each sender's pool (16 MB) and metadata (1.3 MB) mapped and locked after that
+    #: sender exits (upstream eclipse-zenoh/zenoh issue 2787), so a proxy or router grows by
+    #: 17 MB per restart of a device server. See hal/transport/session.py.
+    shared_memory: bool = False
 
     @field_validator("namespace")
     @classmethod

@@ -261,6 +261,41 @@ def zenoh_access_control(transport: TransportConfig) -> dict[str, Any] | None:
     }
 
 
+#: Zenoh issue about shared memory that a receiver keeps locked after its sender exits.
+SHM_LEAK_ISSUE = "eclipse-zenoh/zenoh#2787"
+
+
+def shared_memory_enabled(transport: TransportConfig) -> bool:
+    """Whether this node's session uses Zenoh's shared memory (``transport.shared_memory``).
+
+    Zenoh enables it by default (payloads above 3 kB go through a 16 MB pool per session, when both
+    ends have it on); this project turns it off unless the rig asks: a process with it on keeps the
+    pool and the metadata segment of every sender it received shared memory from mapped and locked
+    after that sender exits (:data:`SHM_LEAK_ISSUE`; measured with zenoh 1.10.2: +17.3 MB locked in
+    the receiver per sender run, never released; 0 with it off on the receiver). With it on, the check that this Zenoh build can allocate shared memory is made
+    now, so that a host without it (no /dev/shm, a build without the feature) is a ConfigError
+    naming the reason instead of a silent fall-back to the socket.
+    """
+    if not transport.shared_memory:
+        return False
+    try:
+        from zenoh import shm
+
+        shm.ShmProvider.default_backend(4096)
+    except Exception as exc:  # ImportError, ZError: the reason is the message
+        raise ConfigError(
+            "", "transport.shared_memory",
+            f"this Zenoh build cannot allocate shared memory ({type(exc).__name__}: {exc}); "
+            "set shared_memory: false (frames then go through the loopback socket)",
+        ) from None
+    log.warning(
+        "transport.shared_memory: on; this process keeps the 17 MB of shared memory of every sender "
+        "it receives from locked after that sender exits (%s): restart it after many sender restarts",
+        SHM_LEAK_ISSUE,
+    )
+    return True
+
+
 def zenoh_config(
     transport: TransportConfig,
     *,
@@ -280,6 +315,7 @@ def zenoh_config(
         # reconnect quickly to a device that restarts (default back-off grows to several seconds)
         "connect/retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5},
         "scouting/multicast/enabled": transport.multicast_scouting,
+        "transport/shared_memory/enabled": shared_memory_enabled(transport),
     }
     if transport.mode == "client":
         # a client started before its router keeps trying instead of failing (start order free)

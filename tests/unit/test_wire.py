@@ -257,3 +257,22 @@ def test_the_stream_codec_declares_the_layout_once_and_accepts_what_decode_accep
     writable = wire.DepthFrameDecoder(copy=True)
     for _ in range(2):
         assert writable.decode(good).depth.flags.writeable
+
+
+def test_shared_memory_is_off_unless_the_rig_asks_and_refused_clearly_when_unavailable(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from zenoh import shm
+
+    off = zenoh_config(TransportConfig(type="zenoh"))
+    assert json.loads(off.get_json("transport/shared_memory/enabled")) is False  # Zenoh's default is on
+    on = zenoh_config(TransportConfig(type="zenoh", shared_memory=True))
+    assert json.loads(on.get_json("transport/shared_memory/enabled")) is True
+
+    def unavailable(size: int) -> None:
+        raise OSError("no /dev/shm")
+
+    monkeypatch.setattr(shm.ShmProvider, "default_backend", unavailable)
+    with pytest.raises(ConfigError, match=r"transport.shared_memory.*cannot allocate shared memory.*no /dev/shm"):
+        zenoh_config(TransportConfig(type="zenoh", shared_memory=True))
+    zenoh_config(TransportConfig(type="zenoh"))  # off: never asks

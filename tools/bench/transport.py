@@ -1,23 +1,35 @@
 """``depthservo bench transport``: depth frames over Zenoh between two processes on loopback.
 
 A child process publishes 320x240 float32 depth frames in the depthservo wire format
-(:mod:`depthservo.hal.transport.wire`, congestion control BLOCK, as ``depthservo serve`` does) and, in the
-same
-run, the same number of bytes as a raw Zenoh put; this process subscribes and decodes them into
-:class:`depthservo.hal.types.DepthFrame` (the proxy's path). Phase 1 sends at 30 Hz (raw and wire frames
-interleaved, so both see the same load): one-way latency median and p99, from the sender's
-monotonic clock (CLOCK_MONOTONIC, shared by the processes of one machine) to the decoded frame.
-Phase 2 sends as fast as possible: the sustained frame rate with no loss (BLOCK never drops).
+(:mod:`depthservo.hal.transport.wire`, congestion control BLOCK, one
+:class:`~depthservo.hal.transport.wire.DepthFrameEncoder` per stream as ``depthservo serve``
+does) and, in the same run, the same number of bytes as raw Zenoh puts; this process subscribes
+and decodes the frames into :class:`depthservo.hal.types.DepthFrame` (one
+:class:`~depthservo.hal.transport.wire.DepthFrameDecoder` per stream, the proxy's path). Phase 1
+sends at 30 Hz, the streams interleaved so that all see the same load: one-way latency median and
+p99, from the sender's monotonic clock (CLOCK_MONOTONIC, shared by the processes of one machine)
+to the decoded frame. Phase 2 sends as fast as possible: the sustained frame rate with no loss
+(BLOCK never drops).
+
+Streams: ``wire`` (a fresh DepthFrame, encoded, put), ``raw`` (a buffer built once, its header
+stamped, put: the issue's baseline), ``raw_copy`` (the same frame's depth copied into that buffer,
+stamped, put: what any sender of a numpy frame pays, since zenoh-python's ``put`` takes only
+``bytes``/``bytearray``, so one copy of the array is the floor of every framing) and ``signed``
+(as ``depthservo serve`` signs under access rules: the signature trailer as the attachment, MACs
+of every payload byte, and checked as a proxy checks them,
+:class:`depthservo.hal.transport.security.PublishedCheck`).
 
 Figures: ``frames`` (wire frames received), ``lost``, ``median_latency_ms``, ``p99_latency_ms``,
-``raw_median_latency_ms``, ``overhead_ratio`` (median / raw median), ``max_fps`` (wire, phase 2).
-Goal: zero loss, median latency <= 1 ms, overhead <= 1.2x.
+``raw_median_latency_ms``, ``overhead_ratio`` (wire median / raw median), ``p99_ratio``,
+``raw_copy_median_latency_ms``, ``overhead_vs_raw_copy`` (wire median / raw_copy median),
+``max_fps`` (wire, phase 2), ``signed_median_latency_ms``, ``signed_overhead_ratio`` (signed /
+raw), ``signing_overhead_ms`` (signed median - wire median: the cost of authenticating a frame).
+Goal (issue 18): zero loss over 10,000 frames, ``overhead_ratio`` <= 1.2.
 
-The same frames signed as ``depthservo serve`` signs them under access rules (the signature
-trailer as the Zenoh attachment, HMAC-SHA256 over the payload where it lies) and checked as a
-proxy checks them (:class:`depthservo.hal.transport.security.PublishedCheck`) are interleaved in
-both phases: ``signed_median_latency_ms``, ``signed_p99_latency_ms``, ``signed_max_fps``,
-``signing_overhead_ms`` (signed median - wire median: the cost of authenticating a frame).
+Sessions are configured as the rig's (``transport.shared_memory`` off, its default). A third
+phase repeats phase 1 with Zenoh's shared memory on at both ends (``shared_memory: true``):
+``shm_median_latency_ms``, ``shm_raw_median_latency_ms``, ``shm_overhead_ratio``,
+``shm_signed_median_latency_ms``.
 """
 
 from __future__ import annotations
@@ -45,6 +57,7 @@ WIDTH, HEIGHT, RATE_HZ = 320, 240, 30.0
 KEYS = {
     "wire": "bench/transport/wire",
     "raw": "bench/transport/raw",
+    "raw_copy": "bench/transport/raw_copy",
     "signed": "bench/transport/signed",
     "wire_flood": "bench/transport/wire_flood",
     "raw_flood": "bench/transport/raw_flood",
@@ -55,8 +68,9 @@ READY = "bench/transport/ready"
 RAW_HEADER = struct.Struct("<dq")
 
 
-def _config(listen: list[str], connect: list[str]) -> zenoh.Config:
+def _config(listen: list[str], connect: list[str], shared_memory: bool = False) -> zenoh.Config:
     cfg = zenoh.Config()
+    cfg.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps(listen))
@@ -71,8 +85,8 @@ def _free_port() -> int:
 
 
 # -- publisher (child process) ------------------------------------------------------------------------
-def publish(port: int, n_paced: int, n_flood: int) -> None:
-    session = zenoh.open(_config([], [f"tcp/127.0.0.1:{port}"]))
+def publish(port: int, n_paced: int, n_flood: int, shared_memory: int = 0) -> None:
+    session = zenoh.open(_config([], [f"tcp/127.0.0.1:{port}"], bool(shared_memory)))
     try:
         ready = threading.Event()
         sub = session.liveliness().declare_subscriber(READY, lambda s: ready.set(), history=True)
@@ -106,14 +120,18 @@ def publish(port: int, n_paced: int, n_flood: int) -> None:
             RAW_HEADER.pack_into(raw, 0, time.monotonic(), seq)
             pubs[key].put(raw)
 
+        def send_raw_copy(key: str, seq: int) -> None:
+            RAW_HEADER.pack_into(raw, 0, time.monotonic(), seq)
+            raw[RAW_HEADER.size : RAW_HEADER.size + depth.nbytes] = depth.data.cast("B")
+            pubs[key].put(raw)
+
         period = 1.0 / RATE_HZ
+        slots = [(send_wire, "wire"), (send_raw, "raw"), (send_raw_copy, "raw_copy"), (send_wire, "signed")]
         t_next = clock.now()
         for i in range(n_paced):
-            send_wire("wire", i)
-            clock.sleep_until(t_next + period / 3)
-            send_raw("raw", i)
-            clock.sleep_until(t_next + 2 * period / 3)
-            send_wire("signed", i)
+            for j, (send, key) in enumerate(slots):
+                clock.sleep_until(t_next + j * period / len(slots))
+                send(key, i)
             t_next += period
             clock.sleep_until(t_next)
         for i in range(n_flood):
@@ -184,10 +202,10 @@ def _fps(arrivals: list[float]) -> float:
     return (len(arrivals) - 1) / (max(arrivals) - min(arrivals))
 
 
-def run(quick: bool = False) -> dict[str, object]:
-    n_paced, n_flood = (45, 500) if quick else (300, 10_000)
+def _measure(n_paced: int, n_flood: int, shared_memory: bool) -> tuple[_Collector, int]:
+    """One run of the publisher child against a fresh subscriber session; (collector, exit code)."""
     port = _free_port()
-    session = zenoh.open(_config([f"tcp/127.0.0.1:{port}"], []))
+    session = zenoh.open(_config([f"tcp/127.0.0.1:{port}"], [], shared_memory))
     col = _Collector()
     subs = [
         session.declare_subscriber(KEYS[k], col.raw_cb(k) if k.startswith("raw") else col.wire_cb(k))
@@ -197,9 +215,10 @@ def run(quick: bool = False) -> dict[str, object]:
     root = Path(__file__).resolve().parents[2]
     child = subprocess.Popen(
         [sys.executable, "-m", "depthservo.tools.bench.transport", "--publish",
-         str(port), str(n_paced), str(n_flood)],
+         str(port), str(n_paced), str(n_flood), str(int(shared_memory))],
         cwd=root,
     )
+    last = "signed_flood" if n_flood else "signed"
     try:
         budget = 60.0 + n_paced / RATE_HZ + n_flood * 0.02
         try:
@@ -210,7 +229,7 @@ def run(quick: bool = False) -> dict[str, object]:
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             with col.lock:
-                done = len(col.seqs["signed_flood"]) >= n_flood
+                done = len(col.seqs[last]) >= (n_flood or n_paced)
             if done:
                 break
             time.sleep(0.01)
@@ -221,37 +240,59 @@ def run(quick: bool = False) -> dict[str, object]:
         session.close()
         if child.poll() is None:
             child.kill()
-    with col.lock:
+    return col, child.returncode if child.returncode is not None else -1
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else float("nan")
+
+
+def run(quick: bool = False) -> dict[str, object]:
+    n_paced, n_flood = (45, 500) if quick else (300, 10_000)
+    col, code = _measure(n_paced, n_flood, shared_memory=False)
+    shm, shm_code = _measure(n_paced, 0, shared_memory=True)
+    with col.lock, shm.lock:
         lost_wire = (n_paced - len(col.seqs["wire"])) + (n_flood - len(col.seqs["wire_flood"]))
         lost_raw = (n_paced - len(col.seqs["raw"])) + (n_flood - len(col.seqs["raw_flood"]))
         lost_signed = (n_paced - len(col.seqs["signed"])) + (n_flood - len(col.seqs["signed_flood"]))
         med, raw_med = _ms(col.latency["wire"], 50), _ms(col.latency["raw"], 50)
-        signed_med = _ms(col.latency["signed"], 50)
+        p99, raw_p99 = _ms(col.latency["wire"], 99), _ms(col.latency["raw"], 99)
+        copy_med, signed_med = _ms(col.latency["raw_copy"], 50), _ms(col.latency["signed"], 50)
+        shm_med, shm_raw = _ms(shm.latency["wire"], 50), _ms(shm.latency["raw"], 50)
         return {
             "frames": len(col.seqs["wire"]) + len(col.seqs["wire_flood"]),
             "lost": lost_wire + col.bad,
             "median_latency_ms": med,
-            "p99_latency_ms": _ms(col.latency["wire"], 99),
+            "p99_latency_ms": p99,
             "raw_median_latency_ms": raw_med,
-            "raw_p99_latency_ms": _ms(col.latency["raw"], 99),
-            "overhead_ratio": med / raw_med if raw_med > 0 else float("nan"),
+            "raw_p99_latency_ms": raw_p99,
+            "overhead_ratio": _ratio(med, raw_med),
+            "p99_ratio": _ratio(p99, raw_p99),
+            "raw_copy_median_latency_ms": copy_med,
+            "overhead_vs_raw_copy": _ratio(med, copy_med),
             "max_fps": _fps(col.arrival["wire_flood"]),
             "raw_max_fps": _fps(col.arrival["raw_flood"]),
             "raw_lost": lost_raw,
             "flood_median_latency_ms": _ms(col.latency["wire_flood"], 50),
             "signed_median_latency_ms": signed_med,
             "signed_p99_latency_ms": _ms(col.latency["signed"], 99),
+            "signed_overhead_ratio": _ratio(signed_med, raw_med),
             "signed_max_fps": _fps(col.arrival["signed_flood"]),
             "signed_lost": lost_signed,
             "signing_overhead_ms": signed_med - med,
+            "shm_median_latency_ms": shm_med,
+            "shm_raw_median_latency_ms": shm_raw,
+            "shm_overhead_ratio": _ratio(shm_med, shm_raw),
+            "shm_signed_median_latency_ms": _ms(shm.latency["signed"], 50),
+            "shm_lost": (n_paced - len(shm.seqs["wire"])) + (n_paced - len(shm.seqs["signed"])) + shm.bad,
             "frame_bytes": WIDTH * HEIGHT * 4,
-            "publisher_exit_code": child.returncode if child.returncode is not None else -1,
+            "publisher_exit_code": code if code != 0 else shm_code,
         }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench.transport")
-    ap.add_argument("--publish", nargs=3, type=int, metavar=("PORT", "PACED", "FLOOD"))
+    ap.add_argument("--publish", nargs=4, type=int, metavar=("PORT", "PACED", "FLOOD", "SHM"))
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     if a.publish:
