@@ -272,9 +272,10 @@ def shared_memory_enabled(transport: TransportConfig) -> bool:
     ends have it on); this project turns it off unless the rig asks: a process with it on keeps the
     pool and the metadata segment of every sender it received shared memory from mapped and locked
     after that sender exits (:data:`SHM_LEAK_ISSUE`; measured with zenoh 1.10.2: +17.3 MB locked in
-    the receiver per sender run, never released; 0 with it off on the receiver). With it on, the check that this Zenoh build can allocate shared memory is made
-    now, so that a host without it (no /dev/shm, a build without the feature) is a ConfigError
-    naming the reason instead of a silent fall-back to the socket.
+    the receiver per sender run, never released; 0 with it off on the receiver). With it on, this
+    checks now that this Zenoh build can allocate shared memory, so that a host without it (no
+    /dev/shm, a build without the feature) is a ConfigError naming the reason instead of a silent
+    fall-back to the socket.
     """
     if not transport.shared_memory:
         return False

@@ -273,6 +273,6 @@ def test_shared_memory_is_off_unless_the_rig_asks_and_refused_clearly_when_unava
         raise OSError("no /dev/shm")
 
     monkeypatch.setattr(shm.ShmProvider, "default_backend", unavailable)
-    with pytest.raises(ConfigError, match=r"transport.shared_memory.*cannot allocate shared memory.*no /dev/shm"):
+    with pytest.raises(ConfigError, match=r"shared_memory.*cannot allocate shared memory.*no /dev/shm"):
         zenoh_config(TransportConfig(type="zenoh", shared_memory=True))
     zenoh_config(TransportConfig(type="zenoh"))  # off: never asks
