@@ -8,22 +8,20 @@ password (version 3)::
 
     user length u8 | user (UTF-8) | signer epoch 8 | counter u64 | wall time f64 | receiver epoch 8 | mac 16
 
-    tail   = the trailer up to the mac
-    k_user = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
-    k_msg  = HMAC-SHA256(k_user, "depthservo/payload/v3" 0x00 | tail | key expr)
-    tag_i  = GMAC-AES-256(k_msg, nonce i, part i)       for the signed parts 0, 1, ... (all their bytes)
-    mac    = HMAC-SHA256(k_user, "depthservo/mac/v3" 0x00 | tail | len(key expr) u16 | key expr
-                         | n u8 | (len(part i) u64 | tag_i) for each part)[:16]
+    k_user  = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
+    k_topic = HMAC-SHA256(k_user, "depthservo/gmac/v3" 0x00 key expr)      (once per user and key)
+    nonce   = signer epoch | counter | wall time | receiver epoch             (the trailer's 32 bytes)
+    mac     = GMAC-AES-256(k_topic, nonce, signed bytes)
 
-Why two layers: HMAC-SHA256 over a 300 KB depth frame costs about 0.3 ms on each side (SHA-256
-runs near 1 GB/s), GMAC (GHASH with carry-less multiplication, NIST SP 800-38D) about 20 us. GMAC
-is a Carter-Wegman MAC: secure (forgery probability about len/16 * 2^-128) as long as a key and
-nonce pair is never reused, which holds because ``k_msg`` is a pseudo-random function of the
-trailer, and the trailer is unique to every message (the signer's random epoch, its per-key
-counter, the key expression in the derivation). So every byte of every part is authenticated under
-a key only the password's holders can derive; the outer HMAC binds the tags to the sender, the
-epochs, the counter, the time and the key expression, and the lengths make the input unambiguous.
-A wrong k_msg (a forged or altered trailer) gives wrong tags, so the outer mac fails.
+GMAC is AES-GCM with the signed bytes as associated data and no plaintext (NIST SP 800-38D): a
+Carter-Wegman MAC over every byte, at memory speed with AES-NI and carry-less multiplication
+(about 20 us for a 300 KB depth frame where HMAC-SHA256 took 0.3 ms at each end). Its one
+requirement, never two messages under one key with one nonce, holds: the key is per user and key
+expression, and the nonce holds the signer's random 8-byte epoch and its counter for that key, so a
+signer never repeats one, and two runs or two signers of one user repeat one with probability
+2^-64. Every trailer field takes part: the user and the key expression through the key, the rest
+as the nonce (GCM derives the tag's mask from the nonce, so a changed nonce gives an unrelated
+tag). Forging a mac without the password succeeds with probability about len/16 * 2^-128.
 
 * Commands, lifecycle and controller queries, and query replies carry it inside the message (wire
   flag ``FLAG_SIGNED``; the signed bytes are the message before it). Published samples (joint
@@ -70,12 +68,7 @@ EPOCH_SIZE = 8
 NO_EPOCH = bytes(EPOCH_SIZE)
 _TAIL = struct.Struct("<8sQd8s")
 _CONTEXT = b"depthservo/command/v1"
-_PAYLOAD_CONTEXT = b"depthservo/payload/v3\0"
-_MAC_CONTEXT = b"depthservo/mac/v3\0"
-_PART_LEN = struct.Struct("<Q")
-_KEY_LEN = struct.Struct("<H")
-_MAX_PARTS = 8
-_NONCES = [i.to_bytes(12, "little") for i in range(_MAX_PARTS)]
+_GMAC_CONTEXT = b"depthservo/gmac/v3\0"
 _MAX_STREAMS = 1024
 Buffer = bytes | bytearray | memoryview
 
@@ -92,22 +85,15 @@ def _key(user: str, password: str) -> bytes:
     return hashlib.sha256(_CONTEXT + b"\0" + user.encode() + b"\0" + password.encode()).digest()
 
 
-def _mac(k_user: bytes, signed: Sequence[Buffer], tail: bytes | memoryview, key_expr: str) -> bytes:
-    """The trailer's mac (module docstring): GMAC tags of the signed parts under a per-message key,
-    bound by HMAC-SHA256 to the trailer and the key expression."""
-    if len(signed) > _MAX_PARTS:
-        raise ValueError(f"at most {_MAX_PARTS} signed parts")
-    key = key_expr.encode()
-    gmac = AESGCM(hmac.digest(k_user, _PAYLOAD_CONTEXT + bytes(tail) + key, "sha256"))
-    h = hmac.new(k_user, _MAC_CONTEXT, hashlib.sha256)
-    h.update(tail)
-    h.update(_KEY_LEN.pack(len(key)))
-    h.update(key)
-    h.update(bytes([len(signed)]))
-    for i, part in enumerate(signed):
-        h.update(_PART_LEN.pack(memoryview(part).nbytes))
-        h.update(gmac.encrypt(_NONCES[i], b"", part))  # no plaintext: the tag over ``part`` as AAD
-    return h.digest()[:MAC_SIZE]
+def _topic_key(k_user: bytes, key_expr: str) -> AESGCM:
+    """The GMAC key of one user on one key expression (module docstring)."""
+    return AESGCM(hmac.digest(k_user, _GMAC_CONTEXT + key_expr.encode(), "sha256"))
+
+
+def _mac(gmac: AESGCM, signed: Sequence[Buffer], nonce: bytes) -> bytes:
+    """GMAC of the signed bytes (one buffer where it lies; several are joined) under ``nonce``."""
+    data = signed[0] if len(signed) == 1 else b"".join(signed)
+    return gmac.encrypt(nonce, b"", data)  # no plaintext: the 16-byte tag over ``data`` as AAD
 
 
 def new_epoch() -> bytes:
@@ -163,6 +149,7 @@ class Signer:
         if not 0 < len(self._user) < 256:
             raise ConfigError("", "transport.auth.user", "must be 1 to 255 bytes")
         self._key = _key(user, password)
+        self._gmacs: dict[str, AESGCM] = {}
         self.epoch = epoch if epoch is not None else new_epoch()
         self._counters: dict[str, int] = {}
         self._lock = threading.Lock()
@@ -172,8 +159,12 @@ class Signer:
         with self._lock:
             self._counters[key_expr] = counter = self._counters.get(key_expr, 0) + 1
         stamp = _TAIL.pack(self.epoch, counter, time.time(), receiver_epoch)
-        tail = bytes([len(self._user)]) + self._user + stamp
-        return tail + _mac(self._key, signed, tail, key_expr)
+        gmac = self._gmacs.get(key_expr)
+        if gmac is None:
+            if len(self._gmacs) >= _MAX_STREAMS:
+                self._gmacs.clear()
+            gmac = self._gmacs[key_expr] = _topic_key(self._key, key_expr)
+        return bytes([len(self._user)]) + self._user + stamp + _mac(gmac, signed, stamp)
 
     def sign(self, message: bytearray, key_expr: str, receiver_epoch: bytes = NO_EPOCH) -> bytearray:
         """Set the signed flag and append the trailer (in place; returns ``message``): commands,
@@ -195,10 +186,22 @@ class _Checker:
 
     def __init__(self, users: Mapping[str, str], allowed: Iterable[str], max_age_s: float = 5.0) -> None:
         self._keys = {u: _key(u, p) for u, p in users.items()}
+        self._gmacs: OrderedDict[tuple[str, str], AESGCM] = OrderedDict()
         self.allowed = frozenset(allowed)
         self.max_age_s = max_age_s
         self._last: OrderedDict[tuple[str, bytes, str], int] = OrderedDict()
         self._lock = threading.Lock()
+
+    def _gmac(self, user: str, key: bytes, key_expr: str) -> AESGCM:
+        """The GMAC key of ``user`` on ``key_expr`` (derived once, a bounded cache)."""
+        stream = (user, key_expr)
+        with self._lock:
+            gmac = self._gmacs.get(stream)
+            if gmac is None:
+                gmac = self._gmacs[stream] = _topic_key(key, key_expr)
+                while len(self._gmacs) > _MAX_STREAMS:
+                    self._gmacs.popitem(last=False)
+            return gmac
 
     def _check(
         self,
@@ -224,7 +227,8 @@ class _Checker:
         if user not in self.allowed:  # before the mac: refusing costs nothing
             allowed = ", ".join(sorted(self.allowed))
             raise AccessDenied(source, f"sender {user!r} may not {self.role} (allowed: {allowed})")
-        if not hmac.compare_digest(_mac(key, signed, tr[: 1 + n + _TAIL.size], key_expr), tr[-MAC_SIZE:]):
+        if not hmac.compare_digest(_mac(self._gmac(user, key, key_expr), signed, tr[1 + n : -MAC_SIZE]),
+                                   tr[-MAC_SIZE:]):
             raise AccessDenied(source, f"bad signature for sender {user!r}")
         epoch, counter, sent, for_epoch = _TAIL.unpack_from(tr, 1 + n)
         if receiver_epoch is not None and for_epoch != receiver_epoch:
