@@ -16,6 +16,8 @@ tls                         ``transport/link/tls/{root_ca_certificate, listen_*,
                             ``enable_mtls`` when this node has both a listen and a connect identity
 access_control              either Zenoh's own ``access_control`` document (has ``rules``), passed
                             through, or the short form below
+shared_memory               ``transport/shared_memory/enabled`` (false unless the rig says true;
+                            see :func:`shared_memory_enabled`)
 ==========================  ======================================================================
 
 Short form of ``access_control`` (see docs/zenoh_transport.md, docs/security.md)::

@@ -512,8 +512,9 @@ class DepthFrameEncoder:
         _SEQ_STAMP.pack_into(self._buf, 8, frame.sequence, frame.timestamp)
         for name, dtype, region in self._views:
             arr = getattr(frame, name)
-            if arr.dtype == dtype and arr.flags.c_contiguous:
-                region[:] = arr.data.cast("B")  # one memcpy in the interpreter's core
+            mv = arr.data
+            if mv.c_contiguous and (arr.dtype is dtype or arr.dtype == dtype):
+                region[:] = mv.cast("B")  # one memcpy in the interpreter's core
             else:
                 region[:] = np.ascontiguousarray(arr, dtype).data.cast("B")
         return self._buf
@@ -552,8 +553,8 @@ class DepthFrameDecoder:
         self.max_size = max_size
         self.copy = copy
         self.source = source
-        #: (size, bytes before the sequence, (layout bytes after the stamp, their end), intrinsics
-        #: slice, intrinsics bytes, the first frame's fields, array slots (attribute, dtype, offset, shape))
+        #: (size, bytes before the sequence, layout bytes after the stamp, offset and bytes of the
+        #: intrinsics, the first frame's fields, array slots (attribute, dtype, offset, shape))
         self._cached: tuple[Any, ...] | None = None
 
     def decode(self, data: bytes) -> DepthFrame:
@@ -561,9 +562,9 @@ class DepthFrameDecoder:
         if (
             c is not None
             and len(data) == c[0]
-            and data[:8] == c[1]
-            and data[24 : c[2][1]] == c[2][0]
-            and data[c[3]] == c[4]
+            and data.startswith(c[1])
+            and data.startswith(c[2], 24)
+            and data.startswith(c[4], c[3])
         ):
             seq, stamp = _SEQ_STAMP.unpack_from(data, 8)
             if not math.isfinite(stamp):
@@ -591,20 +592,20 @@ class DepthFrameDecoder:
         for _ in range(n_arrays):
             pos += DESCRIPTOR.size + 4 * data[pos + 1]
         slots = []
-        offset, k_slice = pos, slice(0, 0)
+        offset, k_offset, k_len = pos, 0, 0
         names = {Role.DEPTH: "depth", Role.AMPLITUDE: "amplitude", Role.COLOR: "color"}
         for role, arr in msg.arrays.items():  # in the message's order
             nbytes = arr.size * arr.dtype.itemsize
             if role == Role.INTRINSICS:
-                k_slice = slice(offset, offset + nbytes)
+                k_offset, k_len = offset, nbytes
             else:
                 slots.append((names[role], arr.dtype, offset, arr.shape))
             offset += nbytes
         if not isinstance(data, bytes):
             return frame  # views of a mutable buffer: not a stream's sample, nothing to reuse
-        layout = (bytes(data[24:pos]), pos)
         fields = dict(frame.__dict__)
-        self._cached = (len(data), bytes(data[:8]), layout, k_slice, bytes(data[k_slice]), fields, slots)
+        intrinsics = bytes(data[k_offset : k_offset + k_len])
+        self._cached = (len(data), bytes(data[:8]), bytes(data[24:pos]), k_offset, intrinsics, fields, slots)
         return frame
 
 
