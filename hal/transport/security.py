@@ -4,12 +4,24 @@ Zenoh's access control (built in :mod:`depthservo.hal.transport.session`) drops,
 layer and silently, what sessions that are not allowed send. This module is the second layer, in
 the application, end to end through routers, which can count and log what it refuses. Every
 signed message carries a trailer that names its sender and proves it knows that user's Zenoh
-password (version 2)::
+password (version 3)::
 
     user length u8 | user (UTF-8) | signer epoch 8 | counter u64 | wall time f64 | receiver epoch 8 | mac 16
 
-    mac   = HMAC-SHA256(k_user, signed bytes | trailer up to the mac | key expr)[:16]
-    k_user = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
+    k_user  = SHA256("depthservo/command/v1" 0x00 user 0x00 password)
+    k_topic = HMAC-SHA256(k_user, "depthservo/gmac/v3" 0x00 key expr)      (once per user and key)
+    nonce   = signer epoch | counter | wall time | receiver epoch             (the trailer's 32 bytes)
+    mac     = GMAC-AES-256(k_topic, nonce, signed bytes)
+
+GMAC is AES-GCM with the signed bytes as associated data and no plaintext (NIST SP 800-38D): a
+Carter-Wegman MAC over every byte, at memory speed with AES-NI and carry-less multiplication
+(about 20 us for a 300 KB depth frame where HMAC-SHA256 took 0.3 ms at each end). Its one
+requirement, never two messages under one key with one nonce, holds: the key is per user and key
+expression, and the nonce holds the signer's random 8-byte epoch and its counter for that key, so a
+signer never repeats one, and two runs or two signers of one user repeat one with probability
+2^-64. Every trailer field takes part: the user and the key expression through the key, the rest
+as the nonce (GCM derives the tag's mask from the nonce, so a changed nonce gives an unrelated
+tag). Forging a mac without the password succeeds with probability about len/16 * 2^-128.
 
 * Commands, lifecycle and controller queries, and query replies carry it inside the message (wire
   flag ``FLAG_SIGNED``; the signed bytes are the message before it). Published samples (joint
@@ -44,6 +56,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+
 from depthservo.hal.errors import ConfigError, DeviceError
 from depthservo.hal.transport.wire import FLAG_SIGNED, Message
 
@@ -54,6 +68,7 @@ EPOCH_SIZE = 8
 NO_EPOCH = bytes(EPOCH_SIZE)
 _TAIL = struct.Struct("<8sQd8s")
 _CONTEXT = b"depthservo/command/v1"
+_GMAC_CONTEXT = b"depthservo/gmac/v3\0"
 _MAX_STREAMS = 1024
 Buffer = bytes | bytearray | memoryview
 
@@ -68,6 +83,17 @@ class WrongEpoch(AccessDenied):
 
 def _key(user: str, password: str) -> bytes:
     return hashlib.sha256(_CONTEXT + b"\0" + user.encode() + b"\0" + password.encode()).digest()
+
+
+def _topic_key(k_user: bytes, key_expr: str) -> AESGCM:
+    """The GMAC key of one user on one key expression (module docstring)."""
+    return AESGCM(hmac.digest(k_user, _GMAC_CONTEXT + key_expr.encode(), "sha256"))
+
+
+def _mac(gmac: AESGCM, signed: Sequence[Buffer], nonce: bytes) -> bytes:
+    """GMAC of the signed bytes (one buffer where it lies; several are joined) under ``nonce``."""
+    data = signed[0] if len(signed) == 1 else b"".join(signed)
+    return gmac.encrypt(nonce, b"", data)  # no plaintext: the 16-byte tag over ``data`` as AAD
 
 
 def new_epoch() -> bytes:
@@ -123,6 +149,7 @@ class Signer:
         if not 0 < len(self._user) < 256:
             raise ConfigError("", "transport.auth.user", "must be 1 to 255 bytes")
         self._key = _key(user, password)
+        self._gmacs: dict[str, AESGCM] = {}
         self.epoch = epoch if epoch is not None else new_epoch()
         self._counters: dict[str, int] = {}
         self._lock = threading.Lock()
@@ -132,13 +159,12 @@ class Signer:
         with self._lock:
             self._counters[key_expr] = counter = self._counters.get(key_expr, 0) + 1
         stamp = _TAIL.pack(self.epoch, counter, time.time(), receiver_epoch)
-        tail = bytes([len(self._user)]) + self._user + stamp
-        h = hmac.new(self._key, digestmod=hashlib.sha256)
-        for part in signed:
-            h.update(part)
-        h.update(tail)
-        h.update(key_expr.encode())
-        return tail + h.digest()[:MAC_SIZE]
+        gmac = self._gmacs.get(key_expr)
+        if gmac is None:
+            if len(self._gmacs) >= _MAX_STREAMS:
+                self._gmacs.clear()
+            gmac = self._gmacs[key_expr] = _topic_key(self._key, key_expr)
+        return bytes([len(self._user)]) + self._user + stamp + _mac(gmac, signed, stamp)
 
     def sign(self, message: bytearray, key_expr: str, receiver_epoch: bytes = NO_EPOCH) -> bytearray:
         """Set the signed flag and append the trailer (in place; returns ``message``): commands,
@@ -160,10 +186,22 @@ class _Checker:
 
     def __init__(self, users: Mapping[str, str], allowed: Iterable[str], max_age_s: float = 5.0) -> None:
         self._keys = {u: _key(u, p) for u, p in users.items()}
+        self._gmacs: OrderedDict[tuple[str, str], AESGCM] = OrderedDict()
         self.allowed = frozenset(allowed)
         self.max_age_s = max_age_s
         self._last: OrderedDict[tuple[str, bytes, str], int] = OrderedDict()
         self._lock = threading.Lock()
+
+    def _gmac(self, user: str, key: bytes, key_expr: str) -> AESGCM:
+        """The GMAC key of ``user`` on ``key_expr`` (derived once, a bounded cache)."""
+        stream = (user, key_expr)
+        with self._lock:
+            gmac = self._gmacs.get(stream)
+            if gmac is None:
+                gmac = self._gmacs[stream] = _topic_key(key, key_expr)
+                while len(self._gmacs) > _MAX_STREAMS:
+                    self._gmacs.popitem(last=False)
+            return gmac
 
     def _check(
         self,
@@ -189,12 +227,8 @@ class _Checker:
         if user not in self.allowed:  # before the mac: refusing costs nothing
             allowed = ", ".join(sorted(self.allowed))
             raise AccessDenied(source, f"sender {user!r} may not {self.role} (allowed: {allowed})")
-        h = hmac.new(key, digestmod=hashlib.sha256)
-        for part in signed:
-            h.update(part)
-        h.update(tr[: 1 + n + _TAIL.size])
-        h.update(key_expr.encode())
-        if not hmac.compare_digest(h.digest()[:MAC_SIZE], tr[-MAC_SIZE:]):
+        if not hmac.compare_digest(_mac(self._gmac(user, key, key_expr), signed, tr[1 + n : -MAC_SIZE]),
+                                   tr[-MAC_SIZE:]):
             raise AccessDenied(source, f"bad signature for sender {user!r}")
         epoch, counter, sent, for_epoch = _TAIL.unpack_from(tr, 1 + n)
         if receiver_epoch is not None and for_epoch != receiver_epoch:

@@ -481,6 +481,134 @@ def decode_depth_frame(msg: Message, source: str = "wire") -> DepthFrame:
         raise ProtocolError(source, f"invalid depth frame: {exc}") from None
 
 
+class DepthFrameEncoder:
+    """Encodes the frames of one stream into one reused buffer: the layout is declared once.
+
+    The first frame (and any frame whose intrinsics, frame id or optional arrays change) goes
+    through :func:`encode_depth_frame` into a fresh buffer; every later frame only writes its
+    sequence and stamp into the header and copies its arrays into their places in that buffer, one
+    ``memcpy`` each. The returned buffer is overwritten by the next ``encode``: hand it to
+    something that copies it (Zenoh's ``put`` does) before encoding the next frame.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple[Any, ...] | None = None
+        self._buf = bytearray()
+        #: (DepthFrame attribute, wire dtype, its bytes in the buffer) of every image array
+        self._views: list[tuple[str, np.dtype[Any], memoryview]] = []
+
+    def encode(self, frame: DepthFrame) -> bytearray:
+        k = self._key
+        if (
+            k is None
+            or (frame.intrinsics is not k[0] and frame.intrinsics != k[0])
+            or frame.frame_id != k[1]
+            or (frame.amplitude is None) != k[2]
+            or (frame.color is None) != k[3]
+        ):
+            key = (frame.intrinsics, frame.frame_id, frame.amplitude is None, frame.color is None)
+            self._declare(frame, key)
+            return self._buf
+        _SEQ_STAMP.pack_into(self._buf, 8, frame.sequence, frame.timestamp)
+        for name, dtype, region in self._views:
+            arr = getattr(frame, name)
+            mv = arr.data
+            if mv.c_contiguous and (arr.dtype is dtype or arr.dtype == dtype):
+                region[:] = mv.cast("B")  # one memcpy in the interpreter's core
+            else:
+                region[:] = np.ascontiguousarray(arr, dtype).data.cast("B")
+        return self._buf
+
+    def _declare(self, frame: DepthFrame, key: tuple[Any, ...]) -> None:
+        self._key = None
+        self._buf = encode_depth_frame(frame)  # a fresh buffer: views of the old one may live on
+        msg = decode(bytes(self._buf))  # the arrays' places, in the roles' order
+        mv = memoryview(self._buf)
+        pos = len(self._buf) - sum(a.nbytes for a in msg.arrays.values())
+        self._views = []
+        for role, arr in msg.arrays.items():
+            name = {Role.DEPTH: "depth", Role.AMPLITUDE: "amplitude", Role.COLOR: "color"}.get(role)
+            if name is not None:
+                self._views.append((name, arr.dtype, mv[pos : pos + arr.nbytes]))
+            pos += arr.nbytes
+        self._key = key
+
+
+_DEPTH_KINDS = frozenset({Kind.DEPTH_FRAME})
+
+
+class DepthFrameDecoder:
+    """Decodes the depth frames of one stream, the layout validated once.
+
+    The first frame is parsed and checked in full by :func:`decode` and :func:`decode_depth_frame`;
+    a later frame of the same size whose bytes are identical outside the sequence and the stamp
+    (header, frame id, array descriptors and intrinsics: the whole layout, compared byte for byte)
+    reuses that result: per frame, three comparisons, one unpack, and views of ``data`` in a
+    frame with the first frame's fields (whose checks in ``DepthFrame`` passed for this layout; only the
+    array contents, the sequence and the stamp differ, and the stamp is checked). Anything else
+    takes the full path again, so what is accepted is exactly what :func:`decode` accepts.
+    """
+
+    def __init__(self, max_size: int = DEFAULT_MAX_SIZE, copy: bool = False, source: str = "wire") -> None:
+        self.max_size = max_size
+        self.copy = copy
+        self.source = source
+        #: (size, bytes before the sequence, layout bytes after the stamp, offset and bytes of the
+        #: intrinsics, the first frame's fields, array slots (attribute, dtype, offset, shape))
+        self._cached: tuple[Any, ...] | None = None
+
+    def decode(self, data: bytes) -> DepthFrame:
+        c = self._cached
+        if (
+            c is not None
+            and len(data) == c[0]
+            and data.startswith(c[1])
+            and data.startswith(c[2], 24)
+            and data.startswith(c[4], c[3])
+        ):
+            seq, stamp = _SEQ_STAMP.unpack_from(data, 8)
+            if not math.isfinite(stamp):
+                raise ProtocolError(self.source, "stamp is not finite")
+            # the first frame's fields (intrinsics, frame id; its checks passed for this layout) with
+            # this frame's arrays, stamp and sequence
+            fields = dict(c[5])
+            fields["timestamp"], fields["sequence"] = stamp, seq
+            for name, dt, offset, shape in c[6]:
+                arr = np.ndarray(shape, dt, data, offset)  # read-only: ``data`` is bytes
+                fields[name] = arr.copy() if self.copy else arr
+            frame = object.__new__(DepthFrame)
+            frame.__dict__.update(fields)
+            return frame
+        return self._full(data)
+
+    def _full(self, data: bytes) -> DepthFrame:
+        msg = decode(data, max_size=self.max_size, kinds=_DEPTH_KINDS, copy=self.copy, source=self.source)
+        frame = decode_depth_frame(msg, self.source)
+        self._cached = None
+        if msg.flags:
+            return frame  # a trailer inside the message: not a published sample's layout
+        _, _, _, _, n_arrays, fid_len, *_ = HEADER.unpack_from(data)
+        pos = HEADER_SIZE + fid_len
+        for _ in range(n_arrays):
+            pos += DESCRIPTOR.size + 4 * data[pos + 1]
+        slots = []
+        offset, k_offset, k_len = pos, 0, 0
+        names = {Role.DEPTH: "depth", Role.AMPLITUDE: "amplitude", Role.COLOR: "color"}
+        for role, arr in msg.arrays.items():  # in the message's order
+            nbytes = arr.size * arr.dtype.itemsize
+            if role == Role.INTRINSICS:
+                k_offset, k_len = offset, nbytes
+            else:
+                slots.append((names[role], arr.dtype, offset, arr.shape))
+            offset += nbytes
+        if not isinstance(data, bytes):
+            return frame  # views of a mutable buffer: not a stream's sample, nothing to reuse
+        fields = dict(frame.__dict__)
+        intrinsics = bytes(data[k_offset : k_offset + k_len])
+        self._cached = (len(data), bytes(data[:8]), bytes(data[24:pos]), k_offset, intrinsics, fields, slots)
+        return frame
+
+
 def encode_joint_state(state: JointState, sequence: int = 0) -> bytearray:
     arrays: dict[Role, NDArray[Any]] = {Role.POSITION: state.position, Role.VELOCITY: state.velocity}
     if state.effort is not None:
