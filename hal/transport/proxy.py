@@ -117,7 +117,7 @@ def session_resource(ctx: DeviceContext, transport: TransportConfig, params: Rem
     connect = params.connect if params.connect is not None else list(transport.connect)
     listen = params.listen if params.listen is not None else list(transport.listen)
     key = "zenoh.session:" + json.dumps([sorted(connect), sorted(listen)])
-    return ctx.resource(key, lambda: open_session(transport, listen=listen, connect=connect), _close_session)  # type: ignore[no-any-return]
+    return ctx.resource(key, lambda: open_session(transport, listen=listen, connect=connect), _close_session)
 
 
 def _close_session(session: zenoh.Session) -> None:

@@ -242,7 +242,7 @@ def encode(
     for b in blobs:
         n = b.nbytes
         if n:
-            view[pos : pos + n] = b.reshape(-1).view(np.uint8)
+            view[pos : pos + n] = b.reshape(-1).view(np.uint8).data
         pos += n
     view.release()
     return out
@@ -660,12 +660,8 @@ def decode_odometry(msg: Message, source: str = "wire") -> WheelOdometry:
             raise ProtocolError(source, "odometry extra names and values differ in length")
         extra = {n: float(v) for n, v in zip(names, vals, strict=True)}
     try:
-        return WheelOdometry(
-            (int(ticks[0]), int(ticks[1])),
-            *(float(v) for v in values),
-            msg.stamp,
-            extra,  # type: ignore[arg-type]
-        )
+        x, y, yaw, v, omega = (float(value) for value in values)
+        return WheelOdometry((int(ticks[0]), int(ticks[1])), x, y, yaw, v, omega, msg.stamp, extra)
     except ValueError as exc:
         raise ProtocolError(source, f"invalid odometry: {exc}") from None
 
