@@ -93,6 +93,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from depthservo.hal.types import CameraIntrinsics
+from depthservo.sim_backends.sensor_kernels import (
+    correlated_field,
+    kinect_geometry,
+    kinect_measure,
+    tof_geometry,
+    tof_measure,
+)
 
 F32 = NDArray[np.float32]
 C_LIGHT = 299_792_458.0
@@ -110,12 +117,17 @@ class PixelGrid:
     x: F32 = field(init=False)
     y: F32 = field(init=False)
     ray_norm: F32 = field(init=False)
+    #: x of the columns (w,) and y of the rows (h,): x depends on u only, y on v only
+    x_cols: F32 = field(init=False)
+    y_rows: F32 = field(init=False)
 
     def __post_init__(self) -> None:
         xg, yg = self.intrinsics.normalised_grid()
         self.x = np.ascontiguousarray(xg, dtype=np.float32)
         self.y = np.ascontiguousarray(yg, dtype=np.float32)
         self.ray_norm = np.sqrt(self.x * self.x + self.y * self.y + 1.0).astype(np.float32)
+        self.x_cols = self.x[0].copy()
+        self.y_rows = self.y[:, 0].copy()
 
 
 def _central_diff(z: F32) -> tuple[F32, F32]:
@@ -184,7 +196,7 @@ class FastRandom:
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
-        self._lut = FastRandom._table()
+        self.lut = FastRandom._table()
 
     @staticmethod
     def _table() -> NDArray[np.float32]:
@@ -202,7 +214,7 @@ class FastRandom:
         return np.asarray(raw, dtype=np.uint64).view(np.uint16)[:n].reshape(shape)
 
     def normal(self, shape: tuple[int, ...]) -> F32:
-        return np.take(self._lut, self.uint16(shape))
+        return np.take(self.lut, self.uint16(shape))
 
     def bernoulli(self, shape: tuple[int, ...], prob: float) -> NDArray[np.bool_]:
         """True with probability ``prob`` (to 1/65536)."""
@@ -333,16 +345,30 @@ def correlated_normal(white: F32, sigma_u: float, sigma_v: float) -> F32:
     )
 
 
+def smooth_grid_spec(shape: tuple[int, int], sigma: float) -> tuple[tuple[int, int], int, float]:
+    """(grid shape, step, correlation length on the grid in grid cells) of :func:`smooth_normal`."""
+    step = max(1, int(sigma))
+    if step == 1:
+        return shape, 1, sigma
+    h, w = shape
+    return (-(-h // step) + 1, -(-w // step) + 1), step, sigma / step
+
+
+def smooth_normal_grid(fast: FastRandom, shape: tuple[int, int], sigma: float) -> tuple[F32, int]:
+    """The coarse grid of :func:`smooth_normal` and its step: (grid, step); step 1: the field itself."""
+    grid_shape, step, s = smooth_grid_spec(shape, sigma)
+    return correlated_normal(fast.normal(grid_shape), s, s), step
+
+
 def smooth_normal(fast: FastRandom, shape: tuple[int, int], sigma: float) -> F32:
     """A unit-variance smooth Gaussian field of correlation length ``sigma`` (px), drawn on a grid
     coarser by floor(sigma) and interpolated (bilinear) to ``shape``."""
-    step = max(1, int(sigma))
+    grid, step = smooth_normal_grid(fast, shape, sigma)
     if step == 1:
-        return correlated_normal(fast.normal(shape), sigma, sigma)
+        return grid
     h, w = shape
-    ch, cw = -(-h // step) + 1, -(-w // step) + 1
-    coarse = correlated_normal(fast.normal((ch, cw)), sigma / step, sigma / step)
-    up = cv2.resize(coarse, (cw * step, ch * step), interpolation=cv2.INTER_LINEAR)
+    ch, cw = grid.shape
+    up = cv2.resize(grid, (cw * step, ch * step), interpolation=cv2.INTER_LINEAR)
     return np.ascontiguousarray(up[:h, :w])
 
 
@@ -418,6 +444,29 @@ class KinectNoise:
         self._edge_threshold = (
             float(ndtri(1.0 - model.edge_dropout)) if 0 < model.edge_dropout < 1 else -math.inf
         )
+        # constants of the compiled passes (apply)
+        self._no_image = np.zeros((0, 0), dtype=np.float32)
+        self._no_draws = np.zeros(0, dtype=np.uint16)
+        self._border = tuple(round(b * self.scale) for b in model.invalid_border_px)
+        fx = float(intrinsics.fx)
+        self._shadow_disparity = fx * (model.projector_offset_m - model.registration_baseline_m)
+        self._registration_disparity = -fx * model.registration_baseline_m
+        self._max_run = math.floor(model.hole_fill_px * self.scale + 1e-9)
+        self._mixed_threshold = int(np.uint16(min(max(model.mixed_pixels, 0.0), 1.0) * 65535.0 + 0.5))
+        su, sv = model.noise_corr_px
+        self._noise_kernels = (_unit_kernel(su * self.scale), _unit_kernel(sv * self.scale))
+
+        def grid(sigma: float) -> tuple[tuple[int, int], int, NDArray[np.float32]]:
+            shape, step, s = smooth_grid_spec((h, w), sigma)
+            return shape, step, _unit_kernel(s)
+
+        self._edge_grid = grid(model.edge_dropout_px * self.scale)
+        self._blob_grid = grid(model.dropout_blob_px * self.scale)
+        span = model.dark_reflectivity - model.min_reflectivity
+        self._blob_params = (
+            self._blob_threshold, model.dark_reflectivity, span, model.surface_dropout,
+            float(np.float32(ndtri(1.0 - 1e-6))),
+        )  # fmt: skip
 
     # -- pieces ---------------------------------------------------------------------------------
     def exact(self, z: F32) -> F32:
@@ -499,7 +548,67 @@ class KinectNoise:
         return missing
 
     def apply(self, z: F32, rng: np.random.Generator, reflectivity: F32 | None = None) -> F32:
-        """A noisy measurement of the exact depth map ``z`` (float32, 0 = nothing)."""
+        """A noisy measurement of the exact depth map ``z`` (float32, 0 = nothing).
+
+        The model of :meth:`apply_reference` in two compiled passes
+        (:mod:`depthservo.sim_backends.sensor_kernels`): the same image with the random terms off,
+        the same statistics with them on (another random stream).
+        """
+        m = self.model
+        h, w = z.shape
+        fast = self._fast(rng)
+        g, k = self.grid, self.grid.intrinsics
+        z = np.ascontiguousarray(z, dtype=np.float32)
+        refl = (
+            self._no_image if reflectivity is None else np.ascontiguousarray(reflectivity, dtype=np.float32)
+        )
+        zm, inv, edge, near, ratio, n_edge, n_near = kinect_geometry(
+            z, g.x_cols, g.y_rows, g.ray_norm, k.fx, k.fy, m.min_range, m.max_range, float(self._cos_max),
+            m.edge_jump_w, refl, m.min_reflectivity, self._border, self._shadow_disparity,
+            self._registration_disparity, self._max_run, self._ratio_lut,
+        )  # fmt: skip
+        blob_mode = 0
+        dark_possible = reflectivity is not None and m.dark_reflectivity > m.min_reflectivity
+        if dark_possible and np.any(refl < np.float32(m.dark_reflectivity)):
+            blob_mode = 2
+        if blob_mode == 0 and m.surface_dropout > 0:
+            blob_mode = 1
+        edge_spec = self._edge_grid if m.edge_dropout > 0 and n_edge else None
+        blob_spec = self._blob_grid if blob_mode else None
+        n_holes = int(rng.poisson(m.hole_rate * (h * w) / (480.0 * 640.0))) if m.hole_rate > 0 else 0
+        # every 16-bit draw of the frame at once: noise, near-edge jitter, mixed pixels, fields, holes
+        sizes = [
+            h * w,
+            2 * n_near if m.lateral_px > 0 else 0,
+            2 * n_edge if self._mixed_threshold > 0 else 0,
+            math.prod(edge_spec[0]) if edge_spec else 0,
+            math.prod(blob_spec[0]) if blob_spec else 0,
+            4 * n_holes,
+        ]
+        raw = np.split(fast.uint16((sum(sizes),)), np.cumsum(sizes)[:-1])
+        ku, kv = self._noise_kernels
+        noise = correlated_field(raw[0], fast.lut, h, w, ku, kv)
+        edge_field, edge_step = self._no_image, 1
+        if edge_spec:
+            (gh, gw), edge_step, kg = edge_spec
+            edge_field = correlated_field(raw[3], fast.lut, gh, gw, kg, kg)
+        blob_field, blob_step = self._no_image, 1
+        if blob_spec:
+            (gh, gw), blob_step, kg = blob_spec
+            blob_field = correlated_field(raw[4], fast.lut, gh, gw, kg, kg)
+        out = kinect_measure(
+            zm, inv, edge, near, ratio, noise, self._sig_lut, fast.lut,
+            (m.lateral_px, m.lateral_angle_coeff, self.scale), raw[1],
+            self._mixed_threshold, raw[2], m.axial_angle_coeff,
+            (m.quantise, m.disparity_step, m.level_offset), m.depth_unit_m,
+            edge_field, edge_step, self._edge_threshold, blob_field, blob_step, blob_mode,
+            self._blob_params, refl, raw[5],
+        )  # fmt: skip
+        return out
+
+    def apply_reference(self, z: F32, rng: np.random.Generator, reflectivity: F32 | None = None) -> F32:
+        """:meth:`apply` written step by step in numpy: the reference of the compiled passes (kept
+        for ``depthservo bench sim-camera``, which times both, and the equivalence tests)."""
         m = self.model
         h, w = z.shape
         fast = self._fast(rng)
@@ -689,11 +798,57 @@ class ToFNoise:
     def __init__(self, model: ToFModel, intrinsics: CameraIntrinsics) -> None:
         self.model = model
         self.grid = PixelGrid(intrinsics)
+        self._fast_rng: FastRandom | None = None
+        # the wiggling error over one period, 4096 steps (interpolated linearly: within 3e-9 m)
+        n = 4096 if model.wiggling_amplitude_m != 0.0 else 0
+        phase = 2.0 * math.pi * np.arange(n + 1) / max(n, 1) + model.wiggling_phase_rad
+        self._wiggle_lut = (model.wiggling_amplitude_m * np.sin(phase)).astype(np.float32)
 
     def measure(
         self, z: F32, reflectivity: F32, rng: np.random.Generator | None, noise: bool = True
     ) -> tuple[F32, F32]:
-        """(measured z, amplitude image) from the exact z-depth and the IR reflectivity per pixel."""
+        """(measured z, amplitude image) from the exact z-depth and the IR reflectivity per pixel.
+
+        The model of :meth:`measure_reference` in one compiled pass
+        (:func:`~depthservo.sim_backends.sensor_kernels.tof_measure`); with ``multipath`` on, the
+        reference itself (the one-bounce sum over patches stays in numpy).
+        """
+        m = self.model
+        noisy = noise and rng is not None
+        if noisy and m.multipath:
+            return self.measure_reference(z, reflectivity, rng, noise)
+        g, k = self.grid, self.grid.intrinsics
+        h, w = z.shape
+        z = np.ascontiguousarray(z, dtype=np.float32)
+        fly = noisy and m.flying_pixels
+        refl = np.ascontiguousarray(reflectivity, dtype=np.float32)
+        r, a, edge, n_edge = tof_geometry(
+            z, refl, g.x_cols, g.y_rows, g.ray_norm, k.fx, k.fy, m.flying_jump_m if fly else 0.0
+        )
+        if noisy:
+            fast = self._fast(rng)  # type: ignore[arg-type]
+            normal_raw, uniform_raw = np.split(fast.uint16((h * w + n_edge,)), [h * w])
+            lut = fast.lut
+        else:
+            normal_raw = uniform_raw = np.zeros(0, dtype=np.uint16)
+            lut = FastRandom._table()
+        gain = m.amplitude_gain * m.integration_time_s / m.reference_integration_s
+        sigma = m.sigma_ref_m * math.sqrt(m.reference_integration_s / m.integration_time_s)
+        return tof_measure(
+            z, r, a, edge, g.ray_norm, noisy, 4.0 * math.pi * m.modulation_hz / C_LIGHT,
+            self._wiggle_lut, m.wiggling_period, sigma, m.unambiguous_range, m.min_amplitude, gain,
+            normal_raw, uniform_raw, lut,
+        )  # fmt: skip
+
+    def _fast(self, rng: np.random.Generator) -> FastRandom:
+        if self._fast_rng is None or self._fast_rng.rng is not rng:
+            self._fast_rng = FastRandom(rng)
+        return self._fast_rng
+
+    def measure_reference(
+        self, z: F32, reflectivity: F32, rng: np.random.Generator | None, noise: bool = True
+    ) -> tuple[F32, F32]:
+        """:meth:`measure` written step by step in numpy (the reference of the compiled pass)."""
         m = self.model
         hit = z > 0
         r = z * self.grid.ray_norm

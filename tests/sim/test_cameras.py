@@ -348,3 +348,36 @@ def test_tof_multipath_lengthens_distances_near_a_concave_corner(make_rig):
         biases[corner] = float(np.median((f.depth - truth)[both]))
     assert biases[True] > 0.01
     assert abs(biases[False]) < 0.002
+
+
+@pytest.mark.parametrize("backend", ["sim.kinect", "sim.tof"])
+def test_seeded_cameras_give_the_same_frames(make_rig, backend):
+    """Same simulation seed, same noisy frames (the compiled models read their draws in a fixed
+    order); another seed, other frames."""
+
+    def frames(seed: int) -> list[np.ndarray]:
+        params = {"width": 160, "height": 120} if backend == "sim.kinect" else {}
+        cam_cfg = {"kind": "depth_camera", "backend": backend, "params": params, "mount": {"parent": "world"}}
+        cfg = rig_config(
+            "empty",
+            {"cam": cam_cfg},
+            seed=seed,
+            options={"floor": False},
+        )
+        rig = make_rig(cfg)
+        cam, world = rig["cam"], rig.resource("sim.world")
+        world.scene.add_object("floor", Quad(5.0, 5.0), plane_pose((0, 0, 0), (0, 20, 0)), "floor")
+        world.scene.add_object("box", Box((0.2, 0.2, 0.5)), plane_pose((0, 0, 0.5), (0, 0, 0)), "wood")
+        cam.place(camera_looking_down(0.0, 0.0, 2.0))
+        out = []
+        for _ in range(3):
+            out.append(cam.read().depth.copy())
+            world.advance(1.0 / cam.rate_hz)
+        return out
+
+    a, b, c = frames(4), frames(4), frames(5)
+    for fa, fb in zip(a, b, strict=True):
+        np.testing.assert_array_equal(fa, fb)
+    assert (a[0] > 0).mean() > 0.5
+    assert not np.array_equal(a[0], a[1])
+    assert not np.array_equal(a[0], c[0])
