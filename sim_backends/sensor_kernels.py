@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 U16 = NDArray[np.uint16]
+I32 = NDArray[np.int32]
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -119,17 +120,49 @@ def _reflect(i: int, n: int) -> int:
     return i
 
 
-@njit(**_JIT)
-def correlated_field(raw: U16, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F32:
-    """Unit Gaussian field (h, w): white noise ``lut[raw]`` (row-major) filtered by ``ku`` along
-    rows and ``kv`` along columns, borders reflected as ``cv2.BORDER_REFLECT`` (``correlated_normal``).
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_U16 = np.uint64(0xFFFF)
 
-    One pass: each row is looked up, filtered along itself into a ring of 2 rv + 1 rows, and the
-    output row is the column filter over the ring.
+#: the random streams of a Kinect frame: draw64(seed, stream) is the stream's key
+NOISE, EDGE_FIELD, BLOB_FIELD, LATERAL, MIXED, HOLES = 1, 2, 3, 4, 5, 6
+
+
+@njit(**_JIT)
+def draw64(key: np.uint64, i: int) -> np.uint64:
+    """Draw ``i`` of the random stream ``key``: SplitMix64 at counter i (Steele, Lea & Flood,
+    "Fast splittable pseudorandom number generators", OOPSLA 2014), a counter-based generator:
+    any draw is computed on its own, so that a pixel's draws depend on the frame's seed and the
+    pixel only (not on the order of the loops), and the loops vectorise."""
+    x = key + np.uint64(i) * _GOLDEN
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+@njit(**_JIT)
+def _u16(x: np.uint64, j: int) -> int:
+    """The j-th 16-bit part (0-3) of the draw ``x``."""
+    return int((x >> np.uint64(16 * j)) & _U16)
+
+
+@njit(**_JIT)
+def correlated_field(seed: np.uint64, stream: int, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F32:
+    """Unit Gaussian field (h, w): white noise filtered by ``ku`` along rows and ``kv`` along
+    columns, borders reflected as ``cv2.BORDER_REFLECT`` (``correlated_normal``).
+
+    The white noise of row v, pixel u is ``lut[d]``, d the (u % 4)-th 16-bit part of draw
+    v ceil(w / 4) + u // 4 of the stream ``draw64(seed, stream)`` (``lut``: the inverse-CDF table of
+    :class:`~depthservo.sim_backends.sensor_models.FastRandom`). One pass: each row is drawn,
+    filtered along itself into a ring of 2 rv + 1 rows, and the output row is the column filter
+    over the ring.
     """
+    key = draw64(seed, stream)
     ru, rv = ku.shape[0] // 2, kv.shape[0] // 2
     nring = 2 * rv + 1
-    row = np.empty(w + 2 * ru, dtype=np.float32)
+    nq = (w + 3) // 4
+    row = np.empty(w + 2 * ru + 4, dtype=np.float32)
     ring = np.empty((nring, w), dtype=np.float32)
     out = np.empty((h, w), dtype=np.float32)
     done = 0  # rows filtered along themselves so far
@@ -137,9 +170,11 @@ def correlated_field(raw: U16, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F3
     for v in range(h):
         last = min(v + rv, h - 1)
         while done <= last:
-            base = done * w
-            for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
-                row[ru + u] = lut[raw[base + u]]
+            base = done * nq
+            for q in range(nq):
+                x = draw64(key, base + q)
+                for j in range(4):
+                    row[ru + 4 * q + j] = lut[_u16(x, j)]
             for i in range(ru):
                 row[ru - 1 - i] = row[ru + min(i, w - 1)]
                 row[ru + w + i] = row[ru + max(w - 1 - i, 0)]
@@ -209,8 +244,9 @@ def _occlusion_scan(xp: F32, mono: U8, mark: U8) -> bool:
 
 
 @njit(**_JIT)
-def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8) -> None:
-    """OR into ``out`` the pixels of row ``zr`` hidden from x = b (disparity D = fx b in px m)."""
+def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8) -> bool:
+    """OR into ``out`` the pixels of row ``zr`` hidden from x = b (disparity D = fx b in px m);
+    any of them?"""
     w = zr.shape[0]
     dabs = np.float32(abs(disparity))
     inf = np.float32(np.inf)
@@ -223,7 +259,8 @@ def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8)
         if _occlusion_scan(xp, mono, mark):
             for u in range(w):
                 out[u] |= mark[u]
-        return
+            return True
+        return False
     # the mirror test (pixels u' < u with u' + |D(u')| > u + |D(u)|): negated and scanned from the
     # left (buffer index i = w - 1 - u)
     for i in range(w):
@@ -233,14 +270,20 @@ def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8)
     if _occlusion_scan(xp, mono, mark):
         for u in range(w):
             out[u] |= mark[w - 1 - u]
+        return True
+    return False
 
 
 @njit(**_JIT)
-def _fill_short_runs(row: U8, max_len: int) -> None:
-    """Clear the runs of ones of at most ``max_len`` pixels (``_drop_short_runs``)."""
-    w = row.shape[0]
+def _fill_short_runs(row: U8, w: int, max_len: int) -> None:
+    """Clear the runs of ones of at most ``max_len`` pixels among the first ``w`` of ``row``
+    (``_drop_short_runs``); ``row`` is padded with zeros to a multiple of 8 bytes, read 8 at a time."""
+    words = row.view(np.uint64)
     u = 0
     while u < w:
+        if u % _BLOCK == 0 and words[u // _BLOCK] == 0:
+            u += _BLOCK
+            continue
         if row[u] == 0:
             u += 1
             continue
@@ -270,15 +313,16 @@ def kinect_geometry(
     registration_disparity: float,
     max_run: int,
     ratio_lut: F32,
-) -> tuple[F32, F32, U8, U8, F32, int, int]:
-    """Pass 1 of the Kinect model (module doc): (zm, inverse depth, edge, near_edge, ratio, counts).
+) -> tuple[F32, F32, U8, I32, F32, int]:
+    """Pass 1 of the Kinect model (module doc): (zm, inverse depth, edge, near, ratio, n_edge).
 
     ``x`` (w,) and ``y`` (h,): the normalised coordinates of the columns and rows; ``zm``: the
     exact depth, 0 where there is no measurement before the random losses (module doc of the
     models, steps 1-2); the inverse depth 1/z of the exact map (0 where nothing); ``edge`` 1 on a
-    depth edge of the exact map, ``near_edge`` 1 on or next to one (4-neighbourhood); ``ratio``
+    depth edge of the exact map, ``near`` the flat indices v w + u of the pixels on or next to one
+    (4-neighbourhood), in row-major order; ``ratio``
     theta / (pi/2 - theta) of the incidence angle (clipped at ``max_incidence_deg`` by the table);
-    the numbers of edge and near-edge pixels. ``reflectivity`` of shape (0, 0): none given.
+    the number of edge pixels. ``reflectivity`` of shape (0, 0): none given.
     ``shadow_disparity`` fx (b_p - b_r), ``registration_disparity`` -fx b_r (0: no test).
     """
     h, w = z.shape
@@ -300,7 +344,8 @@ def kinect_geometry(
     zm = np.empty((h, w), dtype=np.float32)
     ratio = np.empty((h, w), dtype=np.float32)
     edge = np.empty((h, w), dtype=np.uint8)
-    gone = np.empty(w, dtype=np.uint8)
+    gone_pad = np.zeros(w + _BLOCK - w % _BLOCK, dtype=np.uint8)
+    gone = gone_pad[:w]
     xp = np.empty(w, dtype=np.float32)
     mono = np.zeros(w + 2 * _BLOCK - w % _BLOCK, dtype=np.uint8)
     mark = np.empty(w, dtype=np.uint8)
@@ -313,12 +358,13 @@ def kinect_geometry(
         zr = z[v]
         # missing for geometric reasons: shadows (short runs filled), dark surfaces, margins
         gone[:] = 0
+        shadowed = False
         if shadow_disparity != 0.0:
-            _shadow_row(zr, shadow_disparity, xp, mono, mark, gone)
+            shadowed |= _shadow_row(zr, shadow_disparity, xp, mono, mark, gone)
         if registration_disparity != 0.0:
-            _shadow_row(zr, registration_disparity, xp, mono, mark, gone)
-        if max_run > 0:
-            _fill_short_runs(gone, max_run)
+            shadowed |= _shadow_row(zr, registration_disparity, xp, mono, mark, gone)
+        if max_run > 0 and shadowed:
+            _fill_short_runs(gone_pad, w, max_run)
         if has_refl:
             pr = reflectivity[v]
             for u in range(w):
@@ -350,17 +396,24 @@ def kinect_geometry(
             er[u] = np.uint8((jump > thr) & (zr[u] > 0))
         for u in range(w):
             n_edge += er[u]
-    near = np.empty((h, w), dtype=np.uint8)
+    # the pixels on or next to an edge, row-major: a row of them at a time, read 8 bytes at a time
+    near = np.empty(h * w, dtype=np.int32)
     n_near = 0
+    nr = np.zeros(w + _BLOCK - w % _BLOCK, dtype=np.uint8)
+    words = nr.view(np.uint64)
     for v in range(h):
-        er, eu, ed, nr = edge[v], edge[max(v - 1, 0)], edge[min(v + 1, h - 1)], near[v]
+        er, eu, ed = edge[v], edge[max(v - 1, 0)], edge[min(v + 1, h - 1)]
         for u in range(1, w - 1):
             nr[u] = er[u] | eu[u] | ed[u] | er[u - 1] | er[u + 1]
         for u in (0, w - 1):
             nr[u] = er[u] | eu[u] | ed[u] | er[max(u - 1, 0)] | er[min(u + 1, w - 1)]
-        for u in range(w):
-            n_near += nr[u]
-    return zm, inv, edge, near, ratio, n_edge, n_near
+        for b in range(words.shape[0]):
+            if words[b] != 0:
+                for u in range(b * _BLOCK, min((b + 1) * _BLOCK, w)):
+                    if nr[u] != 0:
+                        near[n_near] = v * w + u
+                        n_near += 1
+    return zm, inv, edge, near[:n_near], ratio, n_edge
 
 
 @njit(**_JIT)
@@ -458,19 +511,45 @@ def _sigma_index(zz: np.float32, n: int) -> int:
 
 
 @njit(**_JIT)
+def _measure_rows(
+    zm: F32,
+    inv: F32,
+    ratio: F32,
+    noise: F32,
+    sig_lut: F32,
+    c_axial: np.float32,
+    do_q: bool,
+    qs: np.float32,
+    qb: np.float32,
+    unit: np.float32,
+    out: F32,
+) -> None:
+    """Every pixel of ``out`` measured as if it had no edge nearby (``_measure_px``)."""
+    h, w = zm.shape
+    n_sig = sig_lut.shape[0]
+    sig = np.empty(w, dtype=np.float32)
+    for v in range(h):
+        zr, ir, rr, nzr, orow = zm[v], inv[v], ratio[v], noise[v], out[v]
+        for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
+            sig[u] = sig_lut[_sigma_index(zr[u], n_sig)]
+        for u in range(w):
+            iz = ir[u]
+            orow[u] = _measure_px(zr[u], iz, iz, sig[u], rr[u], nzr[u], c_axial, do_q, qs, qb, unit)
+
+
+@njit(**_JIT)
 def kinect_measure(
     zm: F32,
     inv: F32,
     edge: U8,
-    near: U8,
+    near: I32,
     ratio: F32,
     noise: F32,
     sig_lut: F32,
     normal_lut: F32,
+    seed: np.uint64,
     lateral: tuple[float, float, float],
-    lateral_raw: U16,
     mixed_threshold: int,
-    mixed_raw: U16,
     axial_angle_coeff: float,
     quantise: tuple[bool, float, float],
     depth_unit_m: float,
@@ -482,25 +561,25 @@ def kinect_measure(
     blob_mode: int,
     blob_params: tuple[float, float, float, float, float],
     reflectivity: F32,
-    hole_raw: U16,
+    n_holes: int,
 ) -> F32:
     """Pass 2 of the Kinect model (module doc): the measured depth.
 
     Every pixel as if it had no edge nearby (vectorised), then the pixels on or next to an edge
-    (``near``, read 8 at a time) one by one: ``lateral`` = (lateral_px, lateral_angle_coeff,
-    scale) (lateral_px 0: off), two 16-bit draws each; an edge pixel mixes when its draw is below
-    ``mixed_threshold`` (0: off), a second draw giving the weight (``mixed_raw``: 2 n_edge
-    draws); ``noise``: the unit correlated field; ``quantise`` = (on, step, offset);
-    ``edge_field`` of shape (0, 0): no losses along edges. ``blob_mode`` 0: no blotches, 1: a fixed
-    threshold, 2: dark surfaces (``blob_params`` = (threshold, dark_reflectivity, span,
-    surface_dropout, threshold of a fraction 1e-6)). ``hole_raw``: four draws per isolated hole
-    (its row and column, 32 bits each).
+    (``near``: their flat indices) one by one: ``lateral`` = (lateral_px, lateral_angle_coeff,
+    scale) (lateral_px 0: off); an edge pixel mixes when a 16-bit draw is below
+    ``mixed_threshold`` (0: off), a second one giving the weight; ``noise``: the unit correlated
+    field; ``quantise`` = (on, step, offset); ``edge_field`` of shape (0, 0): no losses along
+    edges. ``blob_mode`` 0: no blotches, 1: a fixed threshold, 2: dark surfaces (``blob_params`` =
+    (threshold, dark_reflectivity, span, surface_dropout, threshold of a fraction 1e-6));
+    ``n_holes`` isolated holes. The draws of pixel p = v w + u are draw p of the frame's streams
+    (``seed``: :data:`LATERAL`, :data:`MIXED`; hole i: draw i of :data:`HOLES`).
     """
     h, w = zm.shape
     zero = np.float32(0.0)
     lat_px, lat_coeff, scale = np.float32(lateral[0]), np.float32(lateral[1]), np.float32(lateral[2])
     do_lateral = lateral[0] > 0
-    n_edge = mixed_raw.shape[0] // 2
+    k_lat, k_mix = draw64(seed, LATERAL), draw64(seed, MIXED)
     c_axial = np.float32(axial_angle_coeff)
     do_q, qs, qb = quantise[0], np.float32(quantise[1]), np.float32(quantise[2])
     unit = np.float32(depth_unit_m)
@@ -508,64 +587,50 @@ def kinect_measure(
     e_thr = np.float32(edge_threshold)
     n_sig = sig_lut.shape[0]
     out = np.empty((h, w), dtype=np.float32)
-    sig = np.empty(w, dtype=np.float32)
-    pad = np.zeros(w + _BLOCK - w % _BLOCK, dtype=np.uint8)
-    il = 0
-    im = 0
-    for v in range(h):
-        zr, ir, rr, nzr, orow = zm[v], inv[v], ratio[v], noise[v], out[v]
-        for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
-            sig[u] = sig_lut[_sigma_index(zr[u], n_sig)]
-        for u in range(w):
-            iz = ir[u]
-            orow[u] = _measure_px(zr[u], iz, iz, sig[u], rr[u], nzr[u], c_axial, do_q, qs, qb, unit)
-        pad[:w] = near[v]
-        words = pad.view(np.uint64)
-        for b in range(words.shape[0]):
-            if words[b] == 0:
-                continue
-            for u in range(b * _BLOCK, min((b + 1) * _BLOCK, w)):
-                if pad[u] == 0:
-                    continue
-                # on or next to an edge: lateral jitter, mixed pixels, losses along the edge
-                vs, us = v, u
-                if do_lateral:
-                    s = (lat_px + lat_coeff * rr[u]) * scale
-                    du = int(_rint(normal_lut[lateral_raw[2 * il]] * s))
-                    dv = int(_rint(normal_lut[lateral_raw[2 * il + 1]] * s))
-                    il += 1
-                    vs, us = min(max(v + dv, 0), h - 1), min(max(u + du, 0), w - 1)
-                is_edge = edge[v, u] != 0
-                if not is_edge and vs == v and us == u:
-                    continue  # as computed above
-                zl = zm[vs, us]
-                if zl <= 0:
-                    orow[u] = zero
-                    continue
-                iz = inv[vs, us]
-                wv = iz
-                mixed = False
-                if is_edge and mixed_threshold > 0:
-                    if mixed_raw[im] < mixed_threshold:
-                        across = _across_edge(inv, v, u)
-                        if across > 0:
-                            t = np.float32(0.2) + np.float32(0.6) * (
-                                (np.float32(mixed_raw[n_edge + im]) + np.float32(0.5)) / np.float32(65536.0)
-                            )
-                            wv += t * (across - wv)
-                            mixed = True
-                    im += 1
-                if mixed or vs != v or us != u:
-                    s_l = sig_lut[_sigma_index(zl, n_sig)]
-                    orow[u] = _measure_px(zl, wv, iz, s_l, rr[u], nzr[u], c_axial, do_q, qs, qb, unit)
-                if is_edge and has_edge_field and sample_field(edge_field, edge_step, v, u) > e_thr:
-                    orow[u] = zero
+    _measure_rows(zm, inv, ratio, noise, sig_lut, c_axial, do_q, qs, qb, unit, out)
+    for i in range(near.shape[0]):
+        # on or next to an edge: lateral jitter, mixed pixels, losses along the edge
+        p = near[i]
+        v, u = p // w, p % w
+        vs, us = v, u
+        if do_lateral:
+            x = draw64(k_lat, p)
+            s = (lat_px + lat_coeff * ratio[v, u]) * scale
+            du = int(_rint(normal_lut[_u16(x, 0)] * s))
+            dv = int(_rint(normal_lut[_u16(x, 1)] * s))
+            vs, us = min(max(v + dv, 0), h - 1), min(max(u + du, 0), w - 1)
+        is_edge = edge[v, u] != 0
+        if not is_edge and vs == v and us == u:
+            continue  # as computed above
+        zl = zm[vs, us]
+        if zl <= 0:
+            out[v, u] = zero
+            continue
+        iz = inv[vs, us]
+        wv = iz
+        mixed = False
+        if is_edge and mixed_threshold > 0:
+            x = draw64(k_mix, p)
+            if _u16(x, 0) < mixed_threshold:
+                across = _across_edge(inv, v, u)
+                if across > 0:
+                    t = np.float32(0.2) + np.float32(0.6) * (
+                        (np.float32(_u16(x, 1)) + np.float32(0.5)) / np.float32(65536.0)
+                    )
+                    wv += t * (across - wv)
+                    mixed = True
+        if mixed or vs != v or us != u:
+            s_l = sig_lut[_sigma_index(zl, n_sig)]
+            out[v, u] = _measure_px(zl, wv, iz, s_l, ratio[v, u], noise[v, u], c_axial, do_q, qs, qb, unit)
+        if is_edge and has_edge_field and sample_field(edge_field, edge_step, v, u) > e_thr:
+            out[v, u] = zero
     if blob_mode != 0:
         _blotches(out, blob_field, blob_step, blob_mode, blob_params, reflectivity)
-    for i in range(hole_raw.shape[0] // 4):
-        rv = (np.int64(hole_raw[4 * i]) << 16) | np.int64(hole_raw[4 * i + 1])
-        ru = (np.int64(hole_raw[4 * i + 2]) << 16) | np.int64(hole_raw[4 * i + 3])
-        out[(rv * h) >> 32, (ru * w) >> 32] = zero
+    k_hole = draw64(seed, HOLES)
+    for i in range(n_holes):  # row and column from the 32-bit halves of a draw
+        x = draw64(k_hole, i)
+        hv, hu = np.int64(x >> np.uint64(32)), np.int64(x & np.uint64(0xFFFFFFFF))
+        out[(hv * h) >> 32, (hu * w) >> 32] = zero
     return out
 
 

@@ -94,6 +94,9 @@ from numpy.typing import NDArray
 
 from depthservo.hal.types import CameraIntrinsics
 from depthservo.sim_backends.sensor_kernels import (
+    BLOB_FIELD,
+    EDGE_FIELD,
+    NOISE,
     correlated_field,
     kinect_geometry,
     kinect_measure,
@@ -196,10 +199,10 @@ class FastRandom:
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
-        self.lut = FastRandom._table()
+        self.lut = FastRandom.table()
 
     @staticmethod
-    def _table() -> NDArray[np.float32]:
+    def table() -> NDArray[np.float32]:
         """The inverse-CDF table, computed once per process."""
         if FastRandom._LUT is None:
             from scipy.special import ndtri
@@ -446,7 +449,6 @@ class KinectNoise:
         )
         # constants of the compiled passes (apply)
         self._no_image = np.zeros((0, 0), dtype=np.float32)
-        self._no_draws = np.zeros(0, dtype=np.uint16)
         self._border = tuple(round(b * self.scale) for b in model.invalid_border_px)
         fx = float(intrinsics.fx)
         self._shadow_disparity = fx * (model.projector_offset_m - model.registration_baseline_m)
@@ -552,17 +554,19 @@ class KinectNoise:
 
         The model of :meth:`apply_reference` in two compiled passes
         (:mod:`depthservo.sim_backends.sensor_kernels`): the same image with the random terms off,
-        the same statistics with them on (another random stream).
+        the same statistics with them on, from another random stream: one 64-bit seed taken from
+        ``rng`` per frame (and the number of isolated holes), every other draw computed from it
+        by the kernels (:func:`~depthservo.sim_backends.sensor_kernels.draw64`), so that the same
+        seed gives the same frame.
         """
         m = self.model
         h, w = z.shape
-        fast = self._fast(rng)
         g, k = self.grid, self.grid.intrinsics
         z = np.ascontiguousarray(z, dtype=np.float32)
         refl = (
             self._no_image if reflectivity is None else np.ascontiguousarray(reflectivity, dtype=np.float32)
         )
-        zm, inv, edge, near, ratio, n_edge, n_near = kinect_geometry(
+        zm, inv, edge, near, ratio, n_edge = kinect_geometry(
             z, g.x_cols, g.y_rows, g.ray_norm, k.fx, k.fy, m.min_range, m.max_range, float(self._cos_max),
             m.edge_jump_w, refl, m.min_reflectivity, self._border, self._shadow_disparity,
             self._registration_disparity, self._max_run, self._ratio_lut,
@@ -576,33 +580,25 @@ class KinectNoise:
         edge_spec = self._edge_grid if m.edge_dropout > 0 and n_edge else None
         blob_spec = self._blob_grid if blob_mode else None
         n_holes = int(rng.poisson(m.hole_rate * (h * w) / (480.0 * 640.0))) if m.hole_rate > 0 else 0
-        # every 16-bit draw of the frame at once: noise, near-edge jitter, mixed pixels, fields, holes
-        sizes = [
-            h * w,
-            2 * n_near if m.lateral_px > 0 else 0,
-            2 * n_edge if self._mixed_threshold > 0 else 0,
-            math.prod(edge_spec[0]) if edge_spec else 0,
-            math.prod(blob_spec[0]) if blob_spec else 0,
-            4 * n_holes,
-        ]
-        raw = np.split(fast.uint16((sum(sizes),)), np.cumsum(sizes)[:-1])
+        # every draw of the frame from one seed (counter-based streams: sensor_kernels.draw64)
+        seed = np.uint64(rng.bit_generator.random_raw())
+        lut = FastRandom.table()
         ku, kv = self._noise_kernels
-        noise = correlated_field(raw[0], fast.lut, h, w, ku, kv)
+        noise = correlated_field(seed, NOISE, lut, h, w, ku, kv)
         edge_field, edge_step = self._no_image, 1
         if edge_spec:
             (gh, gw), edge_step, kg = edge_spec
-            edge_field = correlated_field(raw[3], fast.lut, gh, gw, kg, kg)
+            edge_field = correlated_field(seed, EDGE_FIELD, lut, gh, gw, kg, kg)
         blob_field, blob_step = self._no_image, 1
         if blob_spec:
             (gh, gw), blob_step, kg = blob_spec
-            blob_field = correlated_field(raw[4], fast.lut, gh, gw, kg, kg)
+            blob_field = correlated_field(seed, BLOB_FIELD, lut, gh, gw, kg, kg)
         out = kinect_measure(
-            zm, inv, edge, near, ratio, noise, self._sig_lut, fast.lut,
-            (m.lateral_px, m.lateral_angle_coeff, self.scale), raw[1],
-            self._mixed_threshold, raw[2], m.axial_angle_coeff,
-            (m.quantise, m.disparity_step, m.level_offset), m.depth_unit_m,
+            zm, inv, edge, near, ratio, noise, self._sig_lut, lut, seed,
+            (m.lateral_px, m.lateral_angle_coeff, self.scale), self._mixed_threshold,
+            m.axial_angle_coeff, (m.quantise, m.disparity_step, m.level_offset), m.depth_unit_m,
             edge_field, edge_step, self._edge_threshold, blob_field, blob_step, blob_mode,
-            self._blob_params, refl, raw[5],
+            self._blob_params, refl, n_holes,
         )  # fmt: skip
         return out
 
@@ -831,7 +827,7 @@ class ToFNoise:
             lut = fast.lut
         else:
             normal_raw = uniform_raw = np.zeros(0, dtype=np.uint16)
-            lut = FastRandom._table()
+            lut = FastRandom.table()
         gain = m.amplitude_gain * m.integration_time_s / m.reference_integration_s
         sigma = m.sigma_ref_m * math.sqrt(m.reference_integration_s / m.integration_time_s)
         return tof_measure(
