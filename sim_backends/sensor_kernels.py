@@ -18,18 +18,23 @@ Kinect v1, two passes plus the random fields:
    filled; then per row, vectorised, the incidence angle from the one-sided depth differences of
    smaller magnitude, the missing data (range, grazing angle, shadow, dark surface, margins), the
    depth edges (4-neighbour jump in inverse depth, clamped at the borders), theta / (pi/2 - theta)
-   from a table, and the pixels on or next to an edge;
+   from a table, and the list of the pixels on or next to an edge;
 2. :func:`correlated_field`: white N(0, 1) noise from 16-bit draws through the inverse-CDF table,
    filtered by a separable kernel (``cv2.BORDER_REFLECT`` borders): the disparity noise and the
    coarse grids of the smooth drop-out fields;
 3. :func:`kinect_measure`: per row, vectorised, the disparity noise, the quantisation to levels
-   and the output units of every pixel; then the pixels on or next to an edge again, one by one
-   (lateral jitter, mixed pixels, losses along edges), and the blotches on dark surfaces, whose
-   smooth fields are sampled bilinearly from their coarse grids as ``cv2.resize`` upsamples them.
+   and the output units of every pixel; then the pixels of the list again, one by one (lateral
+   jitter, mixed pixels, losses along edges), and the blotches on dark surfaces, whose smooth
+   fields are sampled bilinearly from their coarse grids as ``cv2.resize`` upsamples them.
 
-Random numbers are uniform 16-bit integers drawn beforehand from the camera's generator and read
-in a fixed order (row-major over the pixels that need them); Gaussians come from the inverse-CDF
-table of :class:`~depthservo.sim_backends.sensor_models.FastRandom`.
+Random numbers: one 64-bit seed per frame from the camera's generator; every draw is computed
+from it by a counter-based generator (:func:`draw64`, SplitMix64: stream s has the key
+draw64(seed, s), and its draw i is draw64(key, i)), indexed by the pixel (or the row and the group
+of four pixels of a field), so that a frame depends on its seed only, whatever the order of the
+loops, and no array of draws is made beforehand. Gaussians come from the inverse-CDF table of
+:class:`~depthservo.sim_backends.sensor_models.FastRandom` indexed by 16-bit parts of the draws.
+The time-of-flight kernels read 16-bit draws made beforehand by
+:class:`~depthservo.sim_backends.sensor_models.FastRandom`, in row-major order.
 
 Time of flight, :func:`tof_geometry` (amplitude, flying-pixel edges) and :func:`tof_measure`
 (flying pixels, wiggling from a table of one period, amplitude-dependent noise, wrap-around);
@@ -48,6 +53,7 @@ F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 U16 = NDArray[np.uint16]
 I32 = NDArray[np.int32]
+U64 = NDArray[np.uint64]
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -112,11 +118,12 @@ def _rint(x: np.float32) -> np.float32:
 
 @njit(**_JIT)
 def _reflect(i: int, n: int) -> int:
-    """Index i of a row of n reflected as ``cv2.BORDER_REFLECT`` (fedcba|abcdefgh|hgfedcb)."""
-    if i < 0:
-        return min(-1 - i, n - 1)
-    if i >= n:
-        return max(2 * n - 1 - i, 0)
+    """Index i of a row of n reflected as ``cv2.BORDER_REFLECT`` (fedcba|abcdefgh|hgfedcb), as often
+    as needed (OpenCV's ``borderInterpolate``)."""
+    if n == 1:
+        return 0
+    while i < 0 or i >= n:
+        i = -i - 1 if i < 0 else 2 * n - 1 - i
     return i
 
 
@@ -148,44 +155,55 @@ def _u16(x: np.uint64, j: int) -> int:
 
 
 @njit(**_JIT)
+def _filtered_row(
+    key: np.uint64, lut: F32, v: int, w: int, ku: F32, draws: U64, parts: U16, row: F32, out: F32
+) -> None:
+    """Row v of the white noise of the stream ``key`` filtered by ``ku`` (``correlated_field``) into
+    ``out``; scratch: ``draws`` ceil(w / 4) draws and ``parts`` their 16-bit parts (a view, lowest
+    first: little-endian), ``row`` w + 2 r values."""
+    ru = ku.shape[0] // 2
+    nq = draws.shape[0]
+    base = v * nq
+    for q in range(nq):
+        draws[q] = draw64(key, base + q)
+    for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
+        row[ru + u] = lut[parts[u]]
+    for i in range(ru):
+        row[ru - 1 - i] = row[ru + _reflect(-1 - i, w)]
+        row[ru + w + i] = row[ru + _reflect(w + i, w)]
+    k0 = ku[0]
+    for u in range(w):
+        out[u] = k0 * row[u]
+    for i in range(1, 2 * ru + 1):
+        k = ku[i]
+        for u in range(w):
+            out[u] += k * row[u + i]
+
+
+@njit(**_JIT)
 def correlated_field(seed: np.uint64, stream: int, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F32:
     """Unit Gaussian field (h, w): white noise filtered by ``ku`` along rows and ``kv`` along
     columns, borders reflected as ``cv2.BORDER_REFLECT`` (``correlated_normal``).
 
-    The white noise of row v, pixel u is ``lut[d]``, d the (u % 4)-th 16-bit part of draw
-    v ceil(w / 4) + u // 4 of the stream ``draw64(seed, stream)`` (``lut``: the inverse-CDF table of
-    :class:`~depthservo.sim_backends.sensor_models.FastRandom`). One pass: each row is drawn,
+    The white noise of row v, pixel u is ``lut[d]``, d the (u % 4)-th 16-bit part (lowest first)
+    of draw v ceil(w / 4) + u // 4 of the stream ``draw64(seed, stream)`` (``lut``: the inverse-CDF table
+    of :class:`~depthservo.sim_backends.sensor_models.FastRandom`). One pass: each row is drawn,
     filtered along itself into a ring of 2 rv + 1 rows, and the output row is the column filter
     over the ring.
     """
     key = draw64(seed, stream)
     ru, rv = ku.shape[0] // 2, kv.shape[0] // 2
     nring = 2 * rv + 1
-    nq = (w + 3) // 4
-    row = np.empty(w + 2 * ru + 4, dtype=np.float32)
+    row = np.empty(w + 2 * ru, dtype=np.float32)
+    draws = np.empty((w + 3) // 4, dtype=np.uint64)
+    parts = draws.view(np.uint16)
     ring = np.empty((nring, w), dtype=np.float32)
     out = np.empty((h, w), dtype=np.float32)
     done = 0  # rows filtered along themselves so far
-
     for v in range(h):
         last = min(v + rv, h - 1)
         while done <= last:
-            base = done * nq
-            for q in range(nq):
-                x = draw64(key, base + q)
-                for j in range(4):
-                    row[ru + 4 * q + j] = lut[_u16(x, j)]
-            for i in range(ru):
-                row[ru - 1 - i] = row[ru + min(i, w - 1)]
-                row[ru + w + i] = row[ru + max(w - 1 - i, 0)]
-            hr = ring[done % nring]
-            k0 = ku[0]
-            for u in range(w):
-                hr[u] = k0 * row[u]
-            for i in range(1, 2 * ru + 1):
-                k = ku[i]
-                for u in range(w):
-                    hr[u] += k * row[u + i]
+            _filtered_row(key, lut, done, w, ku, draws, parts, row, ring[done % nring])
             done += 1
         orow = out[v]
         src = ring[_reflect(v - rv, h) % nring]
@@ -322,7 +340,7 @@ def kinect_geometry(
     depth edge of the exact map, ``near`` the flat indices v w + u of the pixels on or next to one
     (4-neighbourhood), in row-major order; ``ratio``
     theta / (pi/2 - theta) of the incidence angle (clipped at ``max_incidence_deg`` by the table);
-    the number of edge pixels. ``reflectivity`` of shape (0, 0): none given.
+    ``n_edge`` the number of edge pixels. ``reflectivity`` of shape (0, 0): none given.
     ``shadow_disparity`` fx (b_p - b_r), ``registration_disparity`` -fx b_r (0: no test).
     """
     h, w = z.shape
@@ -353,7 +371,6 @@ def kinect_geometry(
     dv = np.empty(w, dtype=np.float32)
     cos = np.empty(w, dtype=np.float32)
     idx = np.empty(w, dtype=np.int32)
-    n_edge = 0
     for v in range(h):
         zr = z[v]
         # missing for geometric reasons: shadows (short runs filled), dark surfaces, margins
@@ -394,11 +411,11 @@ def kinect_geometry(
             ul, ur = max(u - 1, 0), min(u + 1, w - 1)
             jump = max(max(abs(iw - iu[u]), abs(id_[u] - iw)), max(abs(iw - ir[ul]), abs(ir[ur] - iw)))
             er[u] = np.uint8((jump > thr) & (zr[u] > 0))
-        for u in range(w):
-            n_edge += er[u]
-    # the pixels on or next to an edge, row-major: a row of them at a time, read 8 bytes at a time
+    # the pixels on or next to an edge, row-major (a row at a time, read 8 bytes at a time,
+    # appended without branches), and the number of edge pixels
     near = np.empty(h * w, dtype=np.int32)
     n_near = 0
+    n_edge = 0
     nr = np.zeros(w + _BLOCK - w % _BLOCK, dtype=np.uint8)
     words = nr.view(np.uint64)
     for v in range(h):
@@ -410,9 +427,10 @@ def kinect_geometry(
         for b in range(words.shape[0]):
             if words[b] != 0:
                 for u in range(b * _BLOCK, min((b + 1) * _BLOCK, w)):
-                    if nr[u] != 0:
-                        near[n_near] = v * w + u
-                        n_near += 1
+                    p = v * w + u
+                    near[n_near] = p
+                    n_near += nr[u]
+                    n_edge += er[u]
     return zm, inv, edge, near[:n_near], ratio, n_edge
 
 

@@ -16,7 +16,16 @@ import numpy as np
 import pytest
 
 from depthservo.hal.types import CameraIntrinsics
-from depthservo.sim_backends.sensor_models import KinectModel, KinectNoise, ToFModel, ToFNoise
+from depthservo.sim_backends.sensor_kernels import NOISE, correlated_field
+from depthservo.sim_backends.sensor_models import (
+    FastRandom,
+    KinectModel,
+    KinectNoise,
+    ToFModel,
+    ToFNoise,
+    _unit_kernel,
+    correlated_normal,
+)
 
 K320 = CameraIntrinsics(262.5, 262.5, 159.75, 119.75, 320, 240)
 K160 = CameraIntrinsics(131.25, 131.25, 79.875, 59.875, 160, 120)
@@ -133,6 +142,24 @@ def test_kinect_same_seed_same_frame():
     assert not np.array_equal(a[0], a[1])  # successive frames differ
     other = model.apply(z, np.random.default_rng(12), refl)
     assert not np.array_equal(a[0], other)
+
+
+@pytest.mark.parametrize(
+    ("h", "w", "su", "sv"), [(240, 320, 0.64, 0.43), (120, 161, 1.5, 1.5), (7, 5, 3.0, 0.1), (1, 9, 1.0, 1.0)]
+)
+def test_correlated_field_is_the_filtered_white_noise_of_its_stream(h, w, su, sv):
+    """The kernel's field is its white noise (the 1-tap field of the same seed and stream) filtered
+    as ``correlated_normal`` filters (cv2, reflected borders); the white noise is N(0, 1)."""
+    lut, seed = FastRandom.table(), np.uint64(2**63 + 12345)
+    one = np.ones(1, dtype=np.float32)
+    white = correlated_field(seed, NOISE, lut, h, w, one, one)
+    field = correlated_field(seed, NOISE, lut, h, w, _unit_kernel(su), _unit_kernel(sv))
+    np.testing.assert_allclose(field, correlated_normal(white, su, sv), atol=2e-6)
+    if h * w > 10_000:
+        assert abs(float(white.mean())) < 0.02 and float(white.std()) == pytest.approx(1.0, abs=0.02)
+        assert float(field.std()) == pytest.approx(1.0, abs=0.1)
+        other = correlated_field(seed + np.uint64(1), NOISE, lut, h, w, one, one)
+        assert abs(float(np.corrcoef(white.ravel(), other.ravel())[0, 1])) < 0.05
 
 
 def test_tof_without_noise_is_the_reference_image():

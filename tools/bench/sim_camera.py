@@ -11,8 +11,13 @@ while the carrying robot moves (so that no frame is a cached copy):
   rigs interleaved so that both see the same load; ``speedup_320x240`` is the ratio (goal >= 2);
 * ``tof_176x144_fps``: the time-of-flight camera on the PW70 pan-tilt, sphere scene (seed 002);
 * ``kinect_320x240_render_ms`` / ``kinect_320x240_model_ms`` / ``model_share``: the split of one
-  320x240 frame between rendering and the noise model, and the model's share of the frame
-  (goal <= 0.10); ``baseline_render_ms``: TinyRenderer's rendering of the same frame;
+  320x240 frame between rendering and the noise model (compiled, ``KinectNoise.apply``), and the
+  model's share of the frame (goal <= 0.10); ``reference_model_ms`` / ``reference_model_share``:
+  the same model in numpy (``KinectNoise.apply_reference``, the path before the compiled
+  kernels) on the same frames, and its share; ``model_speedup`` their ratio;
+  ``model_first_call_ms``: the compiled model's first call in this process (loading the kernels
+  from numba's cache, or compiling them), not in the medians; ``baseline_render_ms``:
+  TinyRenderer's rendering of the same frame;
 * ``load_average_1min``: the machine's load when the run started (the figures are CPU-bound:
   other processes on the 2 cores lower them; the ratios travel between machines).
 
@@ -62,10 +67,16 @@ def _tof_rig() -> dict[str, Any]:
 class _CameraRun:
     """One rig whose camera is read frame after frame while its robot moves."""
 
-    def __init__(self, config: dict[str, Any], move: str) -> None:
+    def __init__(self, config: dict[str, Any], move: str, timed_model: bool = False) -> None:
         self.rig = build_rig(parse_rig(config, "<bench>"))
         self.rig.activate()
         self.cam: Any = self.rig["camera"]
+        self.model_first_call_ms = float("nan")
+        if timed_model:  # the sensor model's first call (kernels loaded from the cache or compiled)
+            render = self.cam.render_truth()
+            t0 = time.perf_counter()
+            self.cam._measure(render)
+            self.model_first_call_ms = (time.perf_counter() - t0) * 1e3
         self.move = move
         self.mover: Any = self.rig["arm"] if move == "arm" else self.rig["head"]
         self.period = 1.0 / float(self.cam.rate_hz)
@@ -95,17 +106,30 @@ class _CameraRun:
     def fps(self) -> float:
         return float(np.median(self.rates))
 
-    def split(self, n: int) -> dict[str, float]:
-        """Median render and sensor-model times of one frame (ms)."""
-        t_render, t_model = [], []
+    def split(self, n: int, reference: bool = False) -> dict[str, float]:
+        """Median render and sensor-model times of one frame (ms); ``reference``: also the numpy
+        reference of the Kinect model on the same frames (``reference_ms``)."""
+        t_render, t_model, t_ref = [], [], []
+        noise = self.cam.noise_model
         for _ in range(n):
             t0 = time.perf_counter()
             render = self.cam.render_truth()
             t1 = time.perf_counter()
             self.cam._measure(render)
-            t_model.append(time.perf_counter() - t1)
+            t2 = time.perf_counter()
+            t_model.append(t2 - t1)
             t_render.append(t1 - t0)
-        return {"render_ms": float(np.median(t_render)) * 1e3, "model_ms": float(np.median(t_model)) * 1e3}
+            if reference:
+                refl = None
+                if render.segmentation is not None:
+                    refl = self.cam.world.scene.reflectivity_image(render.segmentation)
+                t2 = time.perf_counter()
+                noise.apply_reference(render.z, self.cam.rng, refl)
+                t_ref.append(time.perf_counter() - t2)
+        out = {"render_ms": float(np.median(t_render)) * 1e3, "model_ms": float(np.median(t_model)) * 1e3}
+        if reference:
+            out["reference_ms"] = float(np.median(t_ref)) * 1e3
+        return out
 
     def close(self) -> None:
         self.rig.close()
@@ -125,11 +149,11 @@ def run(quick: bool = False) -> dict[str, object]:
     """Measure the camera rates; ``quick`` uses fewer frames."""
     n = 15 if quick else 90
     out: dict[str, object] = {"load_average_1min": round(os.getloadavg()[0], 2)}
-    fast = _CameraRun(_kinect_rig(320, 240, "raster"), "arm")
+    fast = _CameraRun(_kinect_rig(320, 240, "raster"), "arm", timed_model=True)
     base = _CameraRun(_kinect_rig(320, 240, "tiny"), "arm")
     try:
         _fps([fast, base], n)
-        split = fast.split(max(n // 3, 5))
+        split = fast.split(max(n // 3, 5), reference=True)
         base_split = base.split(max(n // 6, 3))
         out["kinect_320x240_fps"] = round(fast.fps, 2)
         out["baseline_fps"] = round(base.fps, 2)
@@ -137,6 +161,12 @@ def run(quick: bool = False) -> dict[str, object]:
         out["kinect_320x240_render_ms"] = round(split["render_ms"], 2)
         out["kinect_320x240_model_ms"] = round(split["model_ms"], 2)
         out["model_share"] = round(split["model_ms"] / (split["render_ms"] + split["model_ms"]), 3)
+        out["reference_model_ms"] = round(split["reference_ms"], 2)
+        out["reference_model_share"] = round(
+            split["reference_ms"] / (split["render_ms"] + split["reference_ms"]), 3
+        )
+        out["model_speedup"] = round(split["reference_ms"] / split["model_ms"], 2)
+        out["model_first_call_ms"] = round(fast.model_first_call_ms, 1)
         out["baseline_render_ms"] = round(base_split["render_ms"], 2)
     finally:
         fast.close()
