@@ -181,40 +181,68 @@ def _filtered_row(
 
 
 @njit(**_JIT)
+def _field_row(
+    key: np.uint64,
+    lut: F32,
+    h: int,
+    w: int,
+    ku: F32,
+    kv: F32,
+    ring: F32,
+    draws: U64,
+    parts: U16,
+    row: F32,
+    done: int,
+    v: int,
+    out: F32,
+) -> int:
+    """Row v of the field of :func:`correlated_field` into ``out``; the rows filtered along
+    themselves so far: ``done`` before, returned after (the last 2 rv + 1 in ``ring``). Rows are
+    asked for in increasing order; rows skipped that no later row needs are not computed."""
+    rv = kv.shape[0] // 2
+    nring = 2 * rv + 1
+    done = max(done, v - rv)
+    last = min(v + rv, h - 1)
+    while done <= last:
+        _filtered_row(key, lut, done, w, ku, draws, parts, row, ring[done % nring])
+        done += 1
+    src = ring[_reflect(v - rv, h) % nring]
+    k0 = kv[0]
+    for u in range(w):
+        out[u] = k0 * src[u]
+    for j in range(1, nring):
+        k = kv[j]
+        src = ring[_reflect(v + j - rv, h) % nring]
+        for u in range(w):
+            out[u] += k * src[u]
+    return done
+
+
+@njit(**_JIT)
+def _field_buffers(w: int, ku: F32, kv: F32) -> tuple[F32, U64, U16, F32]:
+    """Scratch of :func:`_field_row`: (ring, draws, parts of the draws, row)."""
+    draws = np.empty((w + 3) // 4, dtype=np.uint64)
+    ring = np.empty((kv.shape[0], w), dtype=np.float32)
+    return ring, draws, draws.view(np.uint16), np.empty(w + ku.shape[0] - 1, dtype=np.float32)
+
+
+@njit(**_JIT)
 def correlated_field(seed: np.uint64, stream: int, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F32:
     """Unit Gaussian field (h, w): white noise filtered by ``ku`` along rows and ``kv`` along
     columns, borders reflected as ``cv2.BORDER_REFLECT`` (``correlated_normal``).
 
     The white noise of row v, pixel u is ``lut[d]``, d the (u % 4)-th 16-bit part (lowest first)
-    of draw v ceil(w / 4) + u // 4 of the stream ``draw64(seed, stream)`` (``lut``: the inverse-CDF table
-    of :class:`~depthservo.sim_backends.sensor_models.FastRandom`). One pass: each row is drawn,
-    filtered along itself into a ring of 2 rv + 1 rows, and the output row is the column filter
-    over the ring.
+    of draw v ceil(w / 4) + u // 4 of the stream ``draw64(seed, stream)`` (``lut``: the inverse-CDF
+    table of :class:`~depthservo.sim_backends.sensor_models.FastRandom`). One pass: each row is
+    drawn, filtered along itself into a ring of 2 rv + 1 rows, and the output row is the column
+    filter over the ring (:func:`_field_row`).
     """
     key = draw64(seed, stream)
-    ru, rv = ku.shape[0] // 2, kv.shape[0] // 2
-    nring = 2 * rv + 1
-    row = np.empty(w + 2 * ru, dtype=np.float32)
-    draws = np.empty((w + 3) // 4, dtype=np.uint64)
-    parts = draws.view(np.uint16)
-    ring = np.empty((nring, w), dtype=np.float32)
+    ring, draws, parts, row = _field_buffers(w, ku, kv)
     out = np.empty((h, w), dtype=np.float32)
-    done = 0  # rows filtered along themselves so far
+    done = 0
     for v in range(h):
-        last = min(v + rv, h - 1)
-        while done <= last:
-            _filtered_row(key, lut, done, w, ku, draws, parts, row, ring[done % nring])
-            done += 1
-        orow = out[v]
-        src = ring[_reflect(v - rv, h) % nring]
-        k0 = kv[0]
-        for u in range(w):
-            orow[u] = k0 * src[u]
-        for j in range(1, nring):
-            k = kv[j]
-            src = ring[_reflect(v + j - rv, h) % nring]
-            for u in range(w):
-                orow[u] += k * src[u]
+        done = _field_row(key, lut, h, w, ku, kv, ring, draws, parts, row, done, v, out[v])
     return out
 
 
@@ -529,40 +557,13 @@ def _sigma_index(zz: np.float32, n: int) -> int:
 
 
 @njit(**_JIT)
-def _measure_rows(
-    zm: F32,
-    inv: F32,
-    ratio: F32,
-    noise: F32,
-    sig_lut: F32,
-    c_axial: np.float32,
-    do_q: bool,
-    qs: np.float32,
-    qb: np.float32,
-    unit: np.float32,
-    out: F32,
-) -> None:
-    """Every pixel of ``out`` measured as if it had no edge nearby (``_measure_px``)."""
-    h, w = zm.shape
-    n_sig = sig_lut.shape[0]
-    sig = np.empty(w, dtype=np.float32)
-    for v in range(h):
-        zr, ir, rr, nzr, orow = zm[v], inv[v], ratio[v], noise[v], out[v]
-        for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
-            sig[u] = sig_lut[_sigma_index(zr[u], n_sig)]
-        for u in range(w):
-            iz = ir[u]
-            orow[u] = _measure_px(zr[u], iz, iz, sig[u], rr[u], nzr[u], c_axial, do_q, qs, qb, unit)
-
-
-@njit(**_JIT)
 def kinect_measure(
     zm: F32,
     inv: F32,
     edge: U8,
     near: I32,
     ratio: F32,
-    noise: F32,
+    noise_kernels: tuple[F32, F32],
     sig_lut: F32,
     normal_lut: F32,
     seed: np.uint64,
@@ -571,6 +572,7 @@ def kinect_measure(
     axial_angle_coeff: float,
     quantise: tuple[bool, float, float],
     depth_unit_m: float,
+    edge_kernel: F32,
     edge_field: F32,
     edge_step: int,
     edge_threshold: float,
@@ -581,17 +583,22 @@ def kinect_measure(
     reflectivity: F32,
     n_holes: int,
 ) -> F32:
-    """Pass 2 of the Kinect model (module doc): the measured depth.
+    """Pass 2 of the Kinect model (module doc): the measured depth, a row at a time.
 
-    Every pixel as if it had no edge nearby (vectorised), then the pixels on or next to an edge
-    (``near``: their flat indices) one by one: ``lateral`` = (lateral_px, lateral_angle_coeff,
-    scale) (lateral_px 0: off); an edge pixel mixes when a 16-bit draw is below
-    ``mixed_threshold`` (0: off), a second one giving the weight; ``noise``: the unit correlated
-    field; ``quantise`` = (on, step, offset); ``edge_field`` of shape (0, 0): no losses along
-    edges. ``blob_mode`` 0: no blotches, 1: a fixed threshold, 2: dark surfaces (``blob_params`` =
-    (threshold, dark_reflectivity, span, surface_dropout, threshold of a fraction 1e-6));
-    ``n_holes`` isolated holes. The draws of pixel p = v w + u are draw p of the frame's streams
-    (``seed``: :data:`LATERAL`, :data:`MIXED`; hole i: draw i of :data:`HOLES`).
+    The disparity noise, a unit correlated field (:func:`correlated_field`, stream :data:`NOISE`,
+    ``noise_kernels`` = (along rows, along columns)), is made row by row as it is used. Every pixel
+    of the row as if it had no edge nearby (vectorised), then the row's pixels on or next to an
+    edge (``near``: their flat indices, row-major) one by one: ``lateral`` = (lateral_px,
+    lateral_angle_coeff, scale) (lateral_px 0: off); an edge pixel mixes when a 16-bit draw is
+    below ``mixed_threshold`` (0: off), a second one giving the weight; losses along edges where
+    the smooth field of stream :data:`EDGE_FIELD` exceeds ``edge_threshold``: the field made row
+    by row with ``edge_kernel`` where the row has such pixels, or (``edge_kernel`` empty) sampled
+    from its coarse grid ``edge_field`` (step ``edge_step``; shape (0, 0): no losses);
+    ``quantise`` = (on, step, offset). ``blob_mode`` 0: no blotches, 1: a fixed threshold, 2: dark
+    surfaces (``blob_params`` = (threshold, dark_reflectivity, span, surface_dropout, threshold of
+    a fraction 1e-6)); ``n_holes`` isolated holes. The draws of pixel p = v w + u are draw p of
+    the frame's streams (``seed``: :data:`LATERAL`, :data:`MIXED`; hole i: draw i of
+    :data:`HOLES`).
     """
     h, w = zm.shape
     zero = np.float32(0.0)
@@ -601,47 +608,82 @@ def kinect_measure(
     c_axial = np.float32(axial_angle_coeff)
     do_q, qs, qb = quantise[0], np.float32(quantise[1]), np.float32(quantise[2])
     unit = np.float32(depth_unit_m)
-    has_edge_field = edge_field.shape[0] > 0
     e_thr = np.float32(edge_threshold)
     n_sig = sig_lut.shape[0]
     out = np.empty((h, w), dtype=np.float32)
-    _measure_rows(zm, inv, ratio, noise, sig_lut, c_axial, do_q, qs, qb, unit, out)
-    for i in range(near.shape[0]):
-        # on or next to an edge: lateral jitter, mixed pixels, losses along the edge
-        p = near[i]
-        v, u = p // w, p % w
-        vs, us = v, u
-        if do_lateral:
-            x = draw64(k_lat, p)
-            s = (lat_px + lat_coeff * ratio[v, u]) * scale
-            du = int(_rint(normal_lut[_u16(x, 0)] * s))
-            dv = int(_rint(normal_lut[_u16(x, 1)] * s))
-            vs, us = min(max(v + dv, 0), h - 1), min(max(u + du, 0), w - 1)
-        is_edge = edge[v, u] != 0
-        if not is_edge and vs == v and us == u:
-            continue  # as computed above
-        zl = zm[vs, us]
-        if zl <= 0:
-            out[v, u] = zero
-            continue
-        iz = inv[vs, us]
-        wv = iz
-        mixed = False
-        if is_edge and mixed_threshold > 0:
-            x = draw64(k_mix, p)
-            if _u16(x, 0) < mixed_threshold:
-                across = _across_edge(inv, v, u)
-                if across > 0:
-                    t = np.float32(0.2) + np.float32(0.6) * (
-                        (np.float32(_u16(x, 1)) + np.float32(0.5)) / np.float32(65536.0)
-                    )
-                    wv += t * (across - wv)
-                    mixed = True
-        if mixed or vs != v or us != u:
-            s_l = sig_lut[_sigma_index(zl, n_sig)]
-            out[v, u] = _measure_px(zl, wv, iz, s_l, ratio[v, u], noise[v, u], c_axial, do_q, qs, qb, unit)
-        if is_edge and has_edge_field and sample_field(edge_field, edge_step, v, u) > e_thr:
-            out[v, u] = zero
+    sig = np.empty(w, dtype=np.float32)
+    # the fields made row by row
+    ku, kv = noise_kernels
+    k_noise = draw64(seed, NOISE)
+    n_ring, n_draws, n_parts, n_row = _field_buffers(w, ku, kv)
+    noise = np.empty(w, dtype=np.float32)
+    n_done = 0
+    streamed = edge_kernel.shape[0] > 0
+    gridded = not streamed and edge_field.shape[0] > 0
+    k_edge = draw64(seed, EDGE_FIELD)
+    e_ring, e_draws, e_parts, e_row = _field_buffers(w, edge_kernel, edge_kernel)
+    efield = np.empty(w, dtype=np.float32)
+    e_done = 0
+    i = 0
+    n_near = near.shape[0]
+    for v in range(h):
+        n_done = _field_row(
+            k_noise, normal_lut, h, w, ku, kv, n_ring, n_draws, n_parts, n_row, n_done, v, noise
+        )
+        zr, ir, rr, orow = zm[v], inv[v], ratio[v], out[v]
+        for u in range(w):  # the look-up on its own: a gather keeps a loop from vectorising
+            sig[u] = sig_lut[_sigma_index(zr[u], n_sig)]
+        for u in range(w):
+            iz = ir[u]
+            orow[u] = _measure_px(zr[u], iz, iz, sig[u], rr[u], noise[u], c_axial, do_q, qs, qb, unit)
+        start, end = i, (v + 1) * w
+        while i < n_near and near[i] < end:
+            i += 1
+        if i > start and streamed:
+            ek = edge_kernel
+            e_done = _field_row(
+                k_edge, normal_lut, h, w, ek, ek, e_ring, e_draws, e_parts, e_row, e_done, v, efield
+            )
+        for j in range(start, i):
+            # on or next to an edge: lateral jitter, mixed pixels, losses along the edge
+            p = near[j]
+            u = p - v * w
+            vs, us = v, u
+            if do_lateral:
+                x = draw64(k_lat, p)
+                s = (lat_px + lat_coeff * rr[u]) * scale
+                du = int(_rint(normal_lut[_u16(x, 0)] * s))
+                dv = int(_rint(normal_lut[_u16(x, 1)] * s))
+                vs, us = min(max(v + dv, 0), h - 1), min(max(u + du, 0), w - 1)
+            is_edge = edge[v, u] != 0
+            if not is_edge and vs == v and us == u:
+                continue  # as computed above
+            zl = zm[vs, us]
+            if zl <= 0:
+                orow[u] = zero
+                continue
+            iz = inv[vs, us]
+            wv = iz
+            mixed = False
+            if is_edge and mixed_threshold > 0:
+                x = draw64(k_mix, p)
+                if _u16(x, 0) < mixed_threshold:
+                    across = _across_edge(inv, v, u)
+                    if across > 0:
+                        t = np.float32(0.2) + np.float32(0.6) * (
+                            (np.float32(_u16(x, 1)) + np.float32(0.5)) / np.float32(65536.0)
+                        )
+                        wv += t * (across - wv)
+                        mixed = True
+            if mixed or vs != v or us != u:
+                s_l = sig_lut[_sigma_index(zl, n_sig)]
+                orow[u] = _measure_px(zl, wv, iz, s_l, rr[u], noise[u], c_axial, do_q, qs, qb, unit)
+            if is_edge and streamed:
+                lost = efield[u] > e_thr
+            else:
+                lost = is_edge and gridded and sample_field(edge_field, edge_step, v, u) > e_thr
+            if lost:
+                orow[u] = zero
     if blob_mode != 0:
         _blotches(out, blob_field, blob_step, blob_mode, blob_params, reflectivity)
     k_hole = draw64(seed, HOLES)

@@ -96,7 +96,6 @@ from depthservo.hal.types import CameraIntrinsics
 from depthservo.sim_backends.sensor_kernels import (
     BLOB_FIELD,
     EDGE_FIELD,
-    NOISE,
     correlated_field,
     kinect_geometry,
     kinect_measure,
@@ -449,6 +448,7 @@ class KinectNoise:
         )
         # constants of the compiled passes (apply)
         self._no_image = np.zeros((0, 0), dtype=np.float32)
+        self._no_kernel = np.zeros(0, dtype=np.float32)
         self._border = tuple(round(b * self.scale) for b in model.invalid_border_px)
         fx = float(intrinsics.fx)
         self._shadow_disparity = fx * (model.projector_offset_m - model.registration_baseline_m)
@@ -583,21 +583,22 @@ class KinectNoise:
         # every draw of the frame from one seed (counter-based streams: sensor_kernels.draw64)
         seed = np.uint64(rng.bit_generator.random_raw())
         lut = FastRandom.table()
-        ku, kv = self._noise_kernels
-        noise = correlated_field(seed, NOISE, lut, h, w, ku, kv)
-        edge_field, edge_step = self._no_image, 1
+        edge_kernel, edge_field, edge_step = self._no_kernel, self._no_image, 1
         if edge_spec:
             (gh, gw), edge_step, kg = edge_spec
-            edge_field = correlated_field(seed, EDGE_FIELD, lut, gh, gw, kg, kg)
+            if edge_step == 1:  # made row by row by kinect_measure, where the row has edges
+                edge_kernel = kg
+            else:
+                edge_field = correlated_field(seed, EDGE_FIELD, lut, gh, gw, kg, kg)
         blob_field, blob_step = self._no_image, 1
         if blob_spec:
             (gh, gw), blob_step, kg = blob_spec
             blob_field = correlated_field(seed, BLOB_FIELD, lut, gh, gw, kg, kg)
         out = kinect_measure(
-            zm, inv, edge, near, ratio, noise, self._sig_lut, lut, seed,
+            zm, inv, edge, near, ratio, self._noise_kernels, self._sig_lut, lut, seed,
             (m.lateral_px, m.lateral_angle_coeff, self.scale), self._mixed_threshold,
             m.axial_angle_coeff, (m.quantise, m.disparity_step, m.level_offset), m.depth_unit_m,
-            edge_field, edge_step, self._edge_threshold, blob_field, blob_step, blob_mode,
+            edge_kernel, edge_field, edge_step, self._edge_threshold, blob_field, blob_step, blob_mode,
             self._blob_params, refl, n_holes,
         )  # fmt: skip
         return out
