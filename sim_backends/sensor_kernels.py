@@ -55,7 +55,6 @@ U16 = NDArray[np.uint16]
 I32 = NDArray[np.int32]
 U64 = NDArray[np.uint64]
 
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -63,12 +62,12 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 # ------------------------------------------------------------------------------------------------
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _smaller(back: np.float32, fwd: np.float32) -> np.float32:
     return fwd if abs(fwd) < abs(back) else back
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _incidence_row(
     z: F32,
     v: int,
@@ -111,12 +110,12 @@ def _incidence_row(
         out[u] = c if ((norm > 0) & (zz > 0)) else zero
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _rint(x: np.float32) -> np.float32:
     return np.float32(np.rint(x))
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _reflect(i: int, n: int) -> int:
     """Index i of a row of n reflected as ``cv2.BORDER_REFLECT`` (fedcba|abcdefgh|hgfedcb), as often
     as needed (OpenCV's ``borderInterpolate``)."""
@@ -136,7 +135,7 @@ _U16 = np.uint64(0xFFFF)
 NOISE, EDGE_FIELD, BLOB_FIELD, LATERAL, MIXED, HOLES = 1, 2, 3, 4, 5, 6
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def draw64(key: np.uint64, i: int) -> np.uint64:
     """Draw ``i`` of the random stream ``key``: SplitMix64 at counter i (Steele, Lea & Flood,
     "Fast splittable pseudorandom number generators", OOPSLA 2014), a counter-based generator:
@@ -148,13 +147,13 @@ def draw64(key: np.uint64, i: int) -> np.uint64:
     return x ^ (x >> np.uint64(31))
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _u16(x: np.uint64, j: int) -> int:
     """The j-th 16-bit part (0-3) of the draw ``x``."""
     return int((x >> np.uint64(16 * j)) & _U16)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _filtered_row(
     key: np.uint64, lut: F32, v: int, w: int, ku: F32, draws: U64, parts: U16, row: F32, out: F32
 ) -> None:
@@ -180,7 +179,7 @@ def _filtered_row(
             out[u] += k * row[u + i]
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _field_row(
     key: np.uint64,
     lut: F32,
@@ -218,7 +217,7 @@ def _field_row(
     return done
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _field_buffers(w: int, ku: F32, kv: F32) -> tuple[F32, U64, U16, F32]:
     """Scratch of :func:`_field_row`: (ring, draws, parts of the draws, row)."""
     draws = np.empty((w + 3) // 4, dtype=np.uint64)
@@ -226,7 +225,7 @@ def _field_buffers(w: int, ku: F32, kv: F32) -> tuple[F32, U64, U16, F32]:
     return ring, draws, draws.view(np.uint16), np.empty(w + ku.shape[0] - 1, dtype=np.float32)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def correlated_field(seed: np.uint64, stream: int, lut: F32, h: int, w: int, ku: F32, kv: F32) -> F32:
     """Unit Gaussian field (h, w): white noise filtered by ``ku`` along rows and ``kv`` along
     columns, borders reflected as ``cv2.BORDER_REFLECT`` (``correlated_normal``).
@@ -254,7 +253,7 @@ _BLOCK = 8
 _ALL_ONES = np.uint64(0x0101010101010101)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _occlusion_scan(xp: F32, mono: U8, mark: U8) -> bool:
     """``mark[i] = 1`` where xp[i] > min(xp[i + 1:]) + 1e-3 (``scanline_occlusion``); any marked?
 
@@ -289,7 +288,7 @@ def _occlusion_scan(xp: F32, mono: U8, mark: U8) -> bool:
     return any_mark
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8) -> bool:
     """OR into ``out`` the pixels of row ``zr`` hidden from x = b (disparity D = fx b in px m);
     any of them?"""
@@ -320,7 +319,7 @@ def _shadow_row(zr: F32, disparity: float, xp: F32, mono: U8, mark: U8, out: U8)
     return False
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _fill_short_runs(row: U8, w: int, max_len: int) -> None:
     """Clear the runs of ones of at most ``max_len`` pixels among the first ``w`` of ``row``
     (``_drop_short_runs``); ``row`` is padded with zeros to a multiple of 8 bytes, read 8 at a time."""
@@ -340,7 +339,7 @@ def _fill_short_runs(row: U8, w: int, max_len: int) -> None:
             row[start:u] = 0
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def kinect_geometry(
     z: F32,
     x: F32,
@@ -462,7 +461,7 @@ def kinect_geometry(
     return zm, inv, edge, near[:n_near], ratio, n_edge
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _across_edge(inv: F32, v: int, u: int) -> np.float32:
     """Inverse depth of the 4-neighbour across the largest jump (``KinectNoise.across_edge``)."""
     h, w = inv.shape
@@ -484,10 +483,10 @@ def _across_edge(inv: F32, v: int, u: int) -> np.float32:
         if diff > best:
             best = diff
             out = nb
-    return out
+    return np.float32(out)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sample_field(grid: F32, step: int, v: int, u: int) -> np.float32:
     """Pixel (v, u) of ``grid`` upsampled ``step`` times by bilinear interpolation.
 
@@ -495,7 +494,7 @@ def sample_field(grid: F32, step: int, v: int, u: int) -> np.float32:
     clamped to the grid (``smooth_normal``); step 1: the grid itself.
     """
     if step == 1:
-        return grid[v, u]
+        return np.float32(grid[v, u])
     gh, gw = grid.shape
     inv = 1.0 / step
     sy = (v + 0.5) * inv - 0.5
@@ -519,7 +518,7 @@ def sample_field(grid: F32, step: int, v: int, u: int) -> np.float32:
     return np.float32((1.0 - fy) * top + fy * bot)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _measure_px(
     zz: np.float32,
     wv: np.float32,
@@ -550,13 +549,13 @@ def _measure_px(
     return o
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _sigma_index(zz: np.float32, n: int) -> int:
     """Index of sigma_w(z) in its table of 1 cm steps (``measure_inverse``)."""
-    return min(max(np.int32(zz * np.float32(100.0)), 0), n - 1)
+    return int(min(max(np.int32(zz * np.float32(100.0)), 0), n - 1))
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def kinect_measure(
     zm: F32,
     inv: F32,
@@ -694,7 +693,7 @@ def kinect_measure(
     return out
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _blotches(
     out: F32,
     field: F32,
@@ -738,7 +737,7 @@ def _blotches(
 # ------------------------------------------------------------------------------------------------
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def tof_geometry(
     z: F32,
     reflectivity: F32,
@@ -798,7 +797,7 @@ def tof_geometry(
     return r, a, edge, n_edge
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _flying_pixel(
     z: F32, r: F32, a: F32, v: int, u: int, wgt: np.float32, k: np.float32
 ) -> tuple[np.float32, np.float32]:
@@ -835,7 +834,7 @@ def _flying_pixel(
     return phase / k, np.sqrt(re * re + im * im)
 
 
-@njit(**_JIT)
+@njit(cache=True, nogil=True, error_model="numpy")
 def tof_measure(
     z: F32,
     r: F32,

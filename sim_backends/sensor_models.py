@@ -449,7 +449,8 @@ class KinectNoise:
         # constants of the compiled passes (apply)
         self._no_image = np.zeros((0, 0), dtype=np.float32)
         self._no_kernel = np.zeros(0, dtype=np.float32)
-        self._border = tuple(round(b * self.scale) for b in model.invalid_border_px)
+        left, right, top, bottom = (round(b * self.scale) for b in model.invalid_border_px)
+        self._border = (left, right, top, bottom)
         fx = float(intrinsics.fx)
         self._shadow_disparity = fx * (model.projector_offset_m - model.registration_baseline_m)
         self._registration_disparity = -fx * model.registration_baseline_m

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -70,7 +70,7 @@ class _CameraRun:
     def __init__(self, config: dict[str, Any], move: str, timed_model: bool = False) -> None:
         self.rig = build_rig(parse_rig(config, "<bench>"))
         self.rig.activate()
-        self.cam: Any = self.rig["camera"]
+        self.cam: Any = cast(Any, self.rig["camera"])
         self.model_first_call_ms = float("nan")
         if timed_model:  # the sensor model's first call (kernels loaded from the cache or compiled)
             render = self.cam.render_truth()
