@@ -7,8 +7,8 @@ the image and compiled by numba (``cache=True``: the machine code is kept in ``_
 vectorise). Every formula and every float32 operation is the one of the reference implementation
 (:meth:`~depthservo.sim_backends.sensor_models.KinectNoise.apply_reference`,
 :meth:`~depthservo.sim_backends.sensor_models.ToFNoise.measure_reference`): with the random terms
-off both give the same image; with them on, the same statistics from another random stream
-(tests/unit/test_sensor_kernels.py).
+off both give the same image; with them on, the Kinect's same statistics from another random
+stream, the time-of-flight camera's same frame (tests/unit/test_sensor_kernels.py).
 
 Kinect v1, two passes plus the random fields:
 
@@ -33,8 +33,8 @@ draw64(seed, s), and its draw i is draw64(key, i)), indexed by the pixel (or the
 of four pixels of a field), so that a frame depends on its seed only, whatever the order of the
 loops, and no array of draws is made beforehand. Gaussians come from the inverse-CDF table of
 :class:`~depthservo.sim_backends.sensor_models.FastRandom` indexed by 16-bit parts of the draws.
-The time-of-flight kernels read 16-bit draws made beforehand by
-:class:`~depthservo.sim_backends.sensor_models.FastRandom`, in row-major order.
+The time-of-flight kernels read the reference's own draws (uniform coverages of the flying
+pixels, then Gaussian noise, from the camera's generator): the same frame for the same seed.
 
 Time of flight, :func:`tof_geometry` (amplitude, flying-pixel edges) and :func:`tof_measure`
 (flying pixels, wiggling from a table of one period, amplitude-dependent noise, wrap-around);
@@ -54,7 +54,6 @@ U8 = NDArray[np.uint8]
 U16 = NDArray[np.uint16]
 I32 = NDArray[np.int32]
 U64 = NDArray[np.uint64]
-
 
 
 # ------------------------------------------------------------------------------------------------
@@ -849,16 +848,15 @@ def tof_measure(
     unambiguous_range: float,
     min_amplitude: float,
     gain: float,
-    normal_raw: U16,
-    uniform_raw: U16,
-    normal_lut: F32,
+    normal: F32,
+    weights: F32,
 ) -> tuple[F32, F32]:
     """(measured z, amplitude image) of the time-of-flight model (``ToFNoise.measure_reference``).
 
     ``flying_k`` = 4 pi f / c; ``wiggle_lut``: the wiggling error over one period (n + 1 samples,
     interpolated linearly; empty: none); ``sigma`` the noise at unit amplitude (m);
-    ``normal_raw``: one 16-bit draw per pixel (the noise), ``uniform_raw`` one per edge pixel (the
-    coverage of a flying pixel).
+    ``normal``: the unit Gaussian noise of every pixel (h, w), ``weights`` the coverage of each
+    flying pixel, row-major (the reference's draws).
     """
     h, w = z.shape
     zero = np.float32(0.0)
@@ -876,7 +874,7 @@ def tof_measure(
             er = edge[v]
             for u in range(w):
                 if er[u] != 0:
-                    wgt = (np.float32(uniform_raw[ie]) + np.float32(0.5)) / np.float32(65536.0)
+                    wgt = weights[ie]
                     ie += 1
                     r_out[v, u], a_out[v, u] = _flying_pixel(z, r, a, v, u, wgt, k)
     z_out = np.empty((h, w), dtype=np.float32)
@@ -885,9 +883,9 @@ def tof_measure(
     for v in range(h):
         zr, rr, ar, nr, zo, ao = z[v], r_out[v], a_out[v], ray_norm[v], z_out[v], a_out[v]
         if noise:
-            base = v * w
+            nr_v = normal[v]
             for u in range(w):  # the look-ups on their own: a gather keeps a loop from vectorising
-                nse[u] = normal_lut[normal_raw[base + u]]
+                nse[u] = nr_v[u]
                 if n_w > 0:
                     t = rr[u] * per_n
                     i = np.int32(t)

@@ -796,7 +796,8 @@ class ToFNoise:
     def __init__(self, model: ToFModel, intrinsics: CameraIntrinsics) -> None:
         self.model = model
         self.grid = PixelGrid(intrinsics)
-        self._fast_rng: FastRandom | None = None
+        self._no_weights = np.zeros(0, dtype=np.float32)
+        self._no_normal = np.zeros((0, 0), dtype=np.float32)
         # the wiggling error over one period, 4096 steps (interpolated linearly: within 3e-9 m)
         n = 4096 if model.wiggling_amplitude_m != 0.0 else 0
         phase = 2.0 * math.pi * np.arange(n + 1) / max(n, 1) + model.wiggling_phase_rad
@@ -808,40 +809,35 @@ class ToFNoise:
         """(measured z, amplitude image) from the exact z-depth and the IR reflectivity per pixel.
 
         The model of :meth:`measure_reference` in one compiled pass
-        (:func:`~depthservo.sim_backends.sensor_kernels.tof_measure`); with ``multipath`` on, the
-        reference itself (the one-bounce sum over patches stays in numpy).
+        (:func:`~depthservo.sim_backends.sensor_kernels.tof_measure`) from the same random draws
+        (the same frame up to float rounding); with ``multipath`` on, the reference itself (the
+        one-bounce sum over patches stays in numpy).
         """
         m = self.model
         noisy = noise and rng is not None
         if noisy and m.multipath:
             return self.measure_reference(z, reflectivity, rng, noise)
         g, k = self.grid, self.grid.intrinsics
-        h, w = z.shape
         z = np.ascontiguousarray(z, dtype=np.float32)
         fly = noisy and m.flying_pixels
         refl = np.ascontiguousarray(reflectivity, dtype=np.float32)
         r, a, edge, n_edge = tof_geometry(
             z, refl, g.x_cols, g.y_rows, g.ray_norm, k.fx, k.fy, m.flying_jump_m if fly else 0.0
         )
+        # the reference's draws, in its order: the flying pixels' coverages, then the noise
+        weights, normal = self._no_weights, self._no_normal
         if noisy:
-            fast = self._fast(rng)  # type: ignore[arg-type]
-            normal_raw, uniform_raw = np.split(fast.uint16((h * w + n_edge,)), [h * w])
-            lut = fast.lut
-        else:
-            normal_raw = uniform_raw = np.zeros(0, dtype=np.uint16)
-            lut = FastRandom.table()
+            assert rng is not None
+            if n_edge:
+                weights = rng.random(n_edge, dtype=np.float32)
+            normal = rng.standard_normal(z.shape, dtype=np.float32)
         gain = m.amplitude_gain * m.integration_time_s / m.reference_integration_s
         sigma = m.sigma_ref_m * math.sqrt(m.reference_integration_s / m.integration_time_s)
         return tof_measure(
             z, r, a, edge, g.ray_norm, noisy, 4.0 * math.pi * m.modulation_hz / C_LIGHT,
             self._wiggle_lut, m.wiggling_period, sigma, m.unambiguous_range, m.min_amplitude, gain,
-            normal_raw, uniform_raw, lut,
+            normal, weights,
         )  # fmt: skip
-
-    def _fast(self, rng: np.random.Generator) -> FastRandom:
-        if self._fast_rng is None or self._fast_rng.rng is not rng:
-            self._fast_rng = FastRandom(rng)
-        return self._fast_rng
 
     def measure_reference(
         self, z: F32, reflectivity: F32, rng: np.random.Generator | None, noise: bool = True

@@ -3,14 +3,13 @@
 * random terms off: the compiled Kinect and time-of-flight passes give the reference's image,
   pixel for pixel (range, grazing angles, shadows, registration, margins, dark surfaces, edges,
   quantisation, units, wrap-around);
-* random terms on: the same statistics from another random stream (noise on a tilted plane, its
-  lag-1 correlation, valid pixels, edge losses, mixed pixels, dark-surface blotches);
+* random terms on: the Kinect's statistics from another random stream (noise on a tilted plane,
+  its lag-1 correlation, valid pixels, edge losses, mixed pixels, dark-surface blotches); the
+  time-of-flight frame of the reference from the same draws;
 * reproducible: the same seed gives the same frame, another seed another frame.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 import pytest
@@ -172,18 +171,17 @@ def test_tof_without_noise_is_the_reference_image():
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
 
 
-def test_tof_noise_has_the_reference_statistics_and_is_reproducible():
+def test_tof_noise_is_the_references_from_the_same_draws():
+    """The compiled time-of-flight model reads the reference's draws in its order: the same frame
+    (to float rounding) from the same seed, flying pixels and wiggling included."""
     z, refl = desk_scene(K_TOF)
-    noise = ToFNoise(dataclasses.replace(ToFModel(), wiggling_amplitude_m=0.0), K_TOF)
-    fast = [noise.measure(z, refl, np.random.default_rng(5 + i))[0] for i in range(4)]
-    ref = [noise.measure_reference(z, refl, np.random.default_rng(50 + i))[0] for i in range(4)]
-    h, w = z.shape
-    rows, cols = slice(int(0.62 * h), int(0.8 * h)), slice(int(0.45 * w), int(0.68 * w))
-    sf = np.nanstd([_plane_residuals(f, z, rows, cols) for f in fast])
-    sr = np.nanstd([_plane_residuals(f, z, rows, cols) for f in ref])
-    assert sf == pytest.approx(sr, rel=0.1)
-    valid_fast, valid_ref = (float(np.mean([(f > 0).mean() for f in fs])) for fs in (fast, ref))
-    assert valid_fast == pytest.approx(valid_ref, abs=0.01)
+    noise = ToFNoise(ToFModel(), K_TOF)
+    for seed in (5, 6):
+        fast = noise.measure(z, refl, np.random.default_rng(seed))
+        ref = noise.measure_reference(z, refl, np.random.default_rng(seed))
+        np.testing.assert_array_equal(fast[0] > 0, ref[0] > 0)
+        np.testing.assert_allclose(fast[0], ref[0], atol=1e-5)
+        np.testing.assert_allclose(fast[1], ref[1], rtol=1e-5, atol=1e-6)
     again = noise.measure(z, refl, np.random.default_rng(5))
-    np.testing.assert_array_equal(again[0], fast[0])
-    assert not np.array_equal(fast[0], fast[1])
+    np.testing.assert_array_equal(again[0], noise.measure(z, refl, np.random.default_rng(5))[0])
+    assert not np.array_equal(again[0], noise.measure(z, refl, np.random.default_rng(6))[0])
