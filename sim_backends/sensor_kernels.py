@@ -551,7 +551,8 @@ def _measure_px(
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sigma_index(zz: np.float32, n: int) -> int:
     """Index of sigma_w(z) in its table of 1 cm steps (``measure_inverse``)."""
-    return int(min(max(np.int32(zz * np.float32(100.0)), 0), n - 1))
+    index = int(np.int32(zz * np.float32(100.0)))
+    return min(max(index, 0), n - 1)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -291,26 +291,26 @@ class KinectModel:
     dropout_blob_px: float = 4.0
     dark_reflectivity: float = 0.12
 
-    def sigma_w(self, z: NDArray[np.floating] | float) -> NDArray:
+    def sigma_w(self, z: NDArray[np.floating] | float) -> NDArray[np.float64]:
         """Disparity (inverse-depth) noise before quantisation (1/m), interpolated in z."""
         zs, ss = zip(*self.disparity_noise, strict=True)
-        return np.interp(np.asarray(z, dtype=np.float64), zs, ss)
+        return np.asarray(np.interp(np.asarray(z, dtype=np.float64), zs, ss), dtype=np.float64)
 
-    def sigma_z(self, z: NDArray[np.floating] | float) -> NDArray:
+    def sigma_z(self, z: NDArray[np.floating] | float) -> NDArray[np.float64]:
         """Axial noise before quantisation (m): sigma_w z^2 (first order in sigma_w z)."""
         z = np.asarray(z, dtype=np.float64)
-        return self.sigma_w(z) * z * z
+        return np.asarray(self.sigma_w(z) * z * z, dtype=np.float64)
 
-    def quantisation_step(self, z: NDArray[np.floating] | float) -> NDArray:
+    def quantisation_step(self, z: NDArray[np.floating] | float) -> NDArray[np.float64]:
         """Depth step between neighbouring levels at z: s z^2 / (1 - s z) (m), s the step in 1/z."""
         z = np.asarray(z, dtype=np.float64)
         s = self.disparity_step
-        return s * z**2 / (1.0 - s * z)
+        return np.asarray(s * z**2 / (1.0 - s * z), dtype=np.float64)
 
-    def quantise_inverse(self, w: NDArray[np.floating]) -> NDArray:
+    def quantise_inverse(self, w: NDArray[np.floating]) -> NDArray[np.float64]:
         """Inverse depth rounded to the nearest level ``level_offset + n disparity_step``."""
         s, b = self.disparity_step, self.level_offset
-        return b + np.rint((np.asarray(w) - b) / s) * s
+        return np.asarray(b + np.rint((np.asarray(w, dtype=np.float64) - b) / s) * s, dtype=np.float64)
 
     def total_sigma(self, z: float) -> float:
         """Standard deviation of the measured depth of a plane at z with quantisation (Sheppard).
@@ -330,7 +330,7 @@ def _unit_kernel(sigma: float) -> NDArray[np.float32]:
     r = max(1, math.ceil(3.0 * sigma))
     x = np.arange(-r, r + 1, dtype=np.float64)
     k = np.exp(-0.5 * (x / sigma) ** 2)
-    return (k / np.sqrt(np.sum(k * k))).astype(np.float32)
+    return np.asarray(k / np.sqrt(np.sum(k * k)), dtype=np.float32)
 
 
 def correlated_normal(white: F32, sigma_u: float, sigma_v: float) -> F32:
@@ -767,12 +767,11 @@ class ToFModel:
         """Period of the wiggling error in distance: a quarter of the unambiguous range (m)."""
         return self.unambiguous_range / 4.0
 
-    def wiggling(self, r: NDArray[np.floating] | float) -> NDArray:
+    def wiggling(self, r: NDArray[np.floating] | float) -> NDArray[np.float64]:
         """Systematic distance error a sin(2 pi r / (c / 8 f) + phi) (m) at true distance r."""
         r = np.asarray(r, dtype=np.float64)
-        return self.wiggling_amplitude_m * np.sin(
-            2.0 * math.pi * r / self.wiggling_period + self.wiggling_phase_rad
-        )
+        phase = 2.0 * math.pi * r / self.wiggling_period + self.wiggling_phase_rad
+        return np.asarray(self.wiggling_amplitude_m * np.sin(phase), dtype=np.float64)
 
     @property
     def unambiguous_range(self) -> float:
@@ -784,10 +783,11 @@ class ToFModel:
         """Readout plus integration time (s)."""
         return self.readout_s + self.integration_time_s
 
-    def sigma_r(self, amplitude_norm: NDArray[np.floating] | float) -> NDArray:
+    def sigma_r(self, amplitude_norm: NDArray[np.floating] | float) -> NDArray[np.float64]:
         """Distance noise (m) at normalised amplitude a = rho cos(theta) / r^2."""
         a = np.maximum(np.asarray(amplitude_norm, dtype=np.float64), 1e-9)
-        return self.sigma_ref_m * math.sqrt(self.reference_integration_s / self.integration_time_s) / a
+        scale = self.sigma_ref_m * math.sqrt(self.reference_integration_s / self.integration_time_s)
+        return np.asarray(scale / a, dtype=np.float64)
 
 
 class ToFNoise:
@@ -898,9 +898,9 @@ class ToFNoise:
         # patch sums over b x b blocks
         hb, wb = h // b, w // b
 
-        def blocks(x: NDArray) -> NDArray:
+        def blocks(x: NDArray[np.float64]) -> NDArray[np.float64]:
             x = x[: hb * b, : wb * b]
-            return x.reshape(hb, b, wb, b, *x.shape[2:]).sum(axis=(1, 3))
+            return np.asarray(x.reshape(hb, b, wb, b, *x.shape[2:]).sum(axis=(1, 3)), dtype=np.float64)
 
         area_px = np.where(hit, z * z / (k.fx * k.fy * g.ray_norm * np.maximum(cos_cam, 0.05)), 0.0)
         wgt = hit.astype(np.float64)
