@@ -4,8 +4,9 @@ Each spec turns a rig's devices into a :class:`~depthservo.controllers.controlle
 
 * ``dense_depth``: dense depth-map servoing (Teulière & Marchand, "Direct 3D servoing using dense
   depth maps", IROS 2012), camera on an arm;
-* ``two_phase``: feature PBVS then dense servoing (Hojaij, "Two-phase visual servoing with depth
-  features", MASc thesis, University of Waterloo 2013), camera on an arm;
+* ``two_phase``: salient features (search mode when there are none), then dense servoing
+  (Hojaij, "Direct visual servoing for grasping using depth maps", MASc thesis, University of
+  Waterloo 2013), camera on an arm;
 * ``pbvs_tracking``: sphere tracking with a time-of-flight camera on a pan-tilt (seed 002, PBVS,
   equations 4-8);
 * ``ibvs_points``: IBVS on four marks with the depth measured per feature (seed 003, D-IBVS).
@@ -22,8 +23,9 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from depthservo.controllers.arm_search import BoundedScanPattern, WorkspaceSearchParams
 from depthservo.controllers.controller import RetargetRequest, ServoTask
 from depthservo.controllers.dense_depth import DenseDepthLaw, DenseDepthParams
 from depthservo.controllers.ibvs import IbvsLaw, IbvsReference
@@ -151,24 +153,64 @@ def tuned_two_phase_params() -> TwoPhaseParams:
     return TwoPhaseParams(dense=tuned_dense_params())
 
 
+def wam_search() -> WorkspaceSearchParams:
+    """Search mode of the WAM + wrist pan-tilt (joints 0-3 the WAM, 4 pan, 5 tilt; thesis sec.
+    3.1.5): the pan sweeps +-0.9 rad around where the target was lost, for three tilt levels
+    (0, -+0.4 rad) at each of three levels of the WAM's base joint (0, -+0.3 rad), at 0.6 rad/s,
+    within the bounds; 30 s of it at most. Rigs state their own (controller.params.search)."""
+    return WorkspaceSearchParams(
+        start_after_s=0.3,
+        budget_s=30.0,
+        pattern=BoundedScanPattern(
+            joints=(4, 0, 5),
+            span_rad=(0.9, 0.3, 0.4),
+            levels=3,
+            rate_rad_s=0.6,
+            bounds_rad=((-1.6, 1.6), (-1.0, 1.0), (-1.2, 1.2)),
+        ),
+    )
+
+
+def two_phase_policy() -> StopPolicy:
+    """The dense stop rule (:func:`dense_policy`: phase one reports no residual, so only phase two
+    can converge), with room for a search (up to the search budget) and phase one."""
+    return dense_policy().model_copy(update={"max_iterations": 2400, "time_budget_s": 90.0})
+
+
 class TwoPhaseController:
-    """``two_phase``: feature PBVS far from the goal, dense depth servoing near it."""
+    """``two_phase``: salient features far from the goal (searching when there are none), dense
+    depth servoing near it. The measurement carries the arm's joints for the search raster."""
 
     roles: ClassVar[dict[str, str]] = {"camera": "depth_camera", "arm": "arm"}
 
     class Params(BaseModel):
+        """``law.dense`` starts from the tuned dense settings: keys given in the rig override
+        them (a rig that sets only ``law.switch_threshold`` keeps the tuned phase two)."""
+
         model_config = ConfigDict(extra="forbid")
         law: TwoPhaseParams = Field(default_factory=tuned_two_phase_params)
-        policy: StopPolicy = Field(
-            default_factory=lambda: dense_policy().model_copy(update={"max_iterations": 900})
-        )
+        search: WorkspaceSearchParams = Field(default_factory=wam_search, description="search mode")
+        policy: StopPolicy = Field(default_factory=two_phase_policy)
         period_s: float | None = Field(None, gt=0.0, description="control period (default: the camera's)")
+
+        @model_validator(mode="before")
+        @classmethod
+        def _tuned_phase_two(cls, data: Any) -> Any:
+            law = data.get("law") if isinstance(data, dict) else None
+            if not isinstance(law, dict):
+                return data
+            dense = law.get("dense")
+            if dense is None or isinstance(dense, dict):
+                tuned = tuned_dense_params().model_dump()
+                law = {**law, "dense": {**tuned, **(dense or {})}}
+                return {**data, "law": law}
+            return data
 
     def build(self, params: Params, devices: Mapping[str, Device]) -> ServoTask:
         camera, arm = _as(devices["camera"], DepthCamera), _as(devices["arm"], Arm)
         return ServoTask(
-            TwoPhaseLaw(params.law), CameraSensor(camera), ArmTwistActuator(arm), params.policy,
-            params.period_s,
+            SearchLaw(TwoPhaseLaw(params.law), params.search), CameraJointsSensor(camera, arm),
+            ArmTwistActuator(arm), params.policy, params.period_s,
         )
 
     def decode_reference(self, request: RetargetRequest, task: ServoTask) -> Any:

@@ -1,35 +1,56 @@
-"""Hojaij's two-phase controller (2013, chapter 3): coarse feature alignment, then dense depth servoing.
+"""Hojaij's two-phase controller (MASc thesis, University of Waterloo 2013, chapter 3).
 
-Phase one (sec. 3.1, :class:`depthservo.controllers.feature_pbvs.FeaturePbvsLaw`) brings the camera from a
-large initial error to near the target view using matched colour features; phase two (sec. 3.2,
-:class:`depthservo.controllers.dense_depth.DenseDepthLaw`, v = -lambda (D L_Z)^+ D (Z - Z*)) minimises the
-depth-map error from there, where its basin of convergence holds.
+Phase one, coarse alignment (sec. 3.1): salient feature matches between the current and the target
+colour image (:mod:`~depthservo.controllers.feature_matching`: SIFT + FLANN by default, ORB as
+the fast option; a strength threshold and the ratio test) move the camera towards the target
+view, by one of two laws (``phase1``):
 
-Switching (the thesis' "manual thresholding", sec. 5.4.2, made explicit): the law switches to the
-dense phase once the feature-estimated pose error |t| < ``switch_translation_m`` and angle <
-``switch_rotation_deg`` for ``switch_steps`` consecutive steps; with hysteresis it returns to the
-feature phase only if the feature error grows above ``back_translation_m`` or
-``back_rotation_deg`` (both larger than the switch thresholds) for ``switch_steps`` steps. In the
-dense phase the feature pose is still estimated every step (for that test) unless
-``monitor_in_dense`` is off. ``info["phase"]`` is "feature" or "dense" (the phase whose twist
-was returned) and ``info["phase_dense"]`` 0/1; ``switch_count`` counts the switches so far;
-a new reference frame restarts in the feature phase.
+* ``image`` (the thesis, sec. 3.1.5): velocities from the matches' image displacements, IBVS on
+  the matched points with their measured depths (:class:`~depthservo.controllers.feature_ibvs.
+  FeatureIbvsLaw`);
+* ``pose``: PBVS on the rigid pose fitted to the matches' 3D points
+  (:class:`~depthservo.controllers.feature_pbvs.FeaturePbvsLaw`).
+
+Without enough salient matches phase one reports ``no_features``; wrapped in
+:class:`~depthservo.controllers.search.SearchLaw` (the controller spec does it) that is the thesis'
+*search mode*: the rig scans its workspace until matches appear and the targeted mode resumes.
+
+Switch (sec. 3.1.5, "Stopping criterion"): "once the relative locations of the features in the
+current scene are within the specified threshold", phase two takes over. Here: the median image
+distance of the consistent matches, in normalised units (px / f, so the threshold does not depend
+on the resolution), below ``switch_threshold`` for ``switch_steps`` consecutive steps. The thesis
+switches once; with hysteresis the law returns to phase one only if that distance grows above
+``back_threshold`` (> ``switch_threshold``) for ``switch_steps`` steps. In phase two the matches
+are still computed every step for that test unless ``monitor_in_dense`` is off.
+
+Phase two, error minimisation (sec. 3.2): dense depth-map servoing
+(:class:`~depthservo.controllers.dense_depth.DenseDepthLaw`, v = -lambda (D L_Z)^+ D (Z - Z*),
+Teulière & Marchand, IROS 2012) unchanged; its residual and inlier fraction are what the stop
+policy judges ("converged" is never declared in phase one, which reports no residual).
+
+``info``: ``phase`` ("feature" or "dense": the phase whose twist was returned), ``phase_dense``
+0/1, ``switch_count``, and phase one's figures (``salient_matches``, ``inliers``,
+``displacement`` ...). A new reference frame restarts in phase one.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import replace
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from depthservo.controllers.base import LawOutput, StepStatus
+from depthservo.controllers.base import CameraJointsView, Law, LawOutput, StepStatus
 from depthservo.controllers.dense_depth import DenseDepthLaw, DenseDepthParams
-from depthservo.controllers.feature_pbvs import FeaturePbvsLaw, FeaturePbvsParams, FeaturePose
+from depthservo.controllers.feature_ibvs import FeatureIbvsLaw, FeatureIbvsParams
+from depthservo.controllers.feature_matching import FeatureMatcher, FeatureParams
+from depthservo.controllers.feature_pbvs import FeaturePbvsLaw, FeaturePbvsParams
+from depthservo.controllers.task import Gain, InteractionMode
 from depthservo.hal.types import DepthFrame
 
-__all__ = ["Phase", "TwoPhaseLaw", "TwoPhaseParams"]
+__all__ = ["FrameLaw", "Phase", "TwoPhaseLaw", "TwoPhaseParams", "frame_of"]
 
 log = logging.getLogger(__name__)
 
@@ -37,105 +58,115 @@ Phase = Literal["feature", "dense"]
 
 
 class TwoPhaseParams(BaseModel):
-    """Settings of :class:`TwoPhaseLaw`."""
+    """Settings of :class:`TwoPhaseLaw` (see the module doc)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    feature: FeaturePbvsParams = Field(default_factory=FeaturePbvsParams)
-    dense: DenseDepthParams = Field(default_factory=DenseDepthParams)
-    switch_translation_m: float = Field(0.02, gt=0.0, description="to the dense phase below this |t| (m)")
-    switch_rotation_deg: float = Field(2.0, gt=0.0, description="... and below this angle (deg)")
-    back_translation_m: float = Field(0.06, gt=0.0, description="back to the feature phase above (m)")
-    back_rotation_deg: float = Field(6.0, gt=0.0, description="... or above this angle (deg)")
+    phase1: Literal["image", "pose"] = Field(
+        "image", description="phase-one law: image displacements (IBVS, the thesis) or fitted pose (PBVS)"
+    )
+    features: FeatureParams = Field(default_factory=FeatureParams, description="detector, matcher, salience")
+    min_inliers: int = Field(10, ge=3, description="fewer consistent salient matches: no_features (search)")
+    image_gain: Gain = Field(default_factory=lambda: Gain.constant(1.0), description="lambda of phase1 image")
+    interaction: InteractionMode = Field(InteractionMode.MEAN, description="L of phase1 image")
+    pose_gain: Gain = Field(default_factory=lambda: Gain.constant(1.0), description="lambda of phase1 pose")
+    dense: DenseDepthParams = Field(default_factory=DenseDepthParams, description="phase two")
+    switch_threshold: float = Field(
+        0.03, gt=0.0, description="to phase two below this median match displacement (px / f)"
+    )
+    back_threshold: float = Field(
+        0.08, gt=0.0, description="back to phase one above this median match displacement (px / f)"
+    )
     switch_steps: int = Field(3, ge=1, description="consecutive steps a switching condition must hold")
-    monitor_in_dense: bool = Field(True, description="estimate the feature pose in the dense phase too")
+    monitor_in_dense: bool = Field(True, description="match features in phase two too (for the back switch)")
 
     @model_validator(mode="after")
     def _hysteresis(self) -> TwoPhaseParams:
-        if (
-            self.back_translation_m <= self.switch_translation_m
-            or self.back_rotation_deg <= self.switch_rotation_deg
-        ):
-            raise ValueError("the back-switch thresholds must exceed the switch thresholds (hysteresis)")
+        if self.back_threshold <= self.switch_threshold:
+            raise ValueError("back_threshold must exceed switch_threshold (hysteresis)")
         return self
 
 
+def frame_of(measurement: DepthFrame | CameraJointsView) -> DepthFrame:
+    """The camera frame of a measurement (a frame, or a frame with the joints carrying the camera)."""
+    return measurement.frame if isinstance(measurement, CameraJointsView) else measurement
+
+
+class FrameLaw:
+    """A law on camera frames fed from :class:`CameraJointsView` measurements (e.g. the dense law
+    alone under a sensor that also reads the joints, for comparisons)."""
+
+    def __init__(self, inner: Law[DepthFrame, DepthFrame]) -> None:
+        self.inner = inner
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, measurement: DepthFrame | CameraJointsView, reference: DepthFrame | None) -> LawOutput:
+        return self.inner.step(frame_of(measurement), reference)
+
+
 class TwoPhaseLaw:
-    """Feature PBVS far from the goal, dense depth servoing near it (see the module doc)."""
+    """Phase one (features) far from the goal, phase two (dense depth) near it (see the module doc)."""
 
     def __init__(self, params: TwoPhaseParams | None = None) -> None:
-        self.params = params or TwoPhaseParams()
-        self.feature = FeaturePbvsLaw(self.params.feature)
-        self.dense = DenseDepthLaw(self.params.dense)
+        self.params = p = params or TwoPhaseParams()
+        self.matcher = FeatureMatcher(p.features)
+        self.phase_one: FeatureIbvsLaw | FeaturePbvsLaw
+        if p.phase1 == "image":
+            self.phase_one = FeatureIbvsLaw(
+                FeatureIbvsParams(features=p.features, gain=p.image_gain, interaction=p.interaction,
+                                  min_inliers=p.min_inliers),
+                self.matcher,
+            )
+        else:
+            self.phase_one = FeaturePbvsLaw(
+                FeaturePbvsParams(features=p.features, gain=p.pose_gain, min_inliers=p.min_inliers),
+                self.matcher,
+            )
+        self.dense = DenseDepthLaw(p.dense)
         self.phase: Phase = "feature"
         self.switch_count = 0
         self._streak = 0
         self._reference: DepthFrame | None = None
 
     def reset(self) -> None:
-        """Back to the feature phase (a new run or a new reference)."""
+        """Back to phase one (a new run or a new reference)."""
         self.phase, self.switch_count, self._streak = "feature", 0, 0
 
-    def _near(self, pose: FeaturePose) -> bool:
+    def _update_phase(self, out: LawOutput) -> None:
         p = self.params
-        return (
-            pose.translation_error_m < p.switch_translation_m
-            and pose.rotation_error_deg < p.switch_rotation_deg
-        )
-
-    def _far(self, pose: FeaturePose) -> bool:
-        p = self.params
-        if pose.matrix is None:  # no feature estimate: no evidence of a large error, stay dense
-            return False
-        return (
-            pose.translation_error_m > p.back_translation_m or pose.rotation_error_deg > p.back_rotation_deg
-        )
-
-    def _update_phase(self, pose: FeaturePose) -> None:
-        cond = self._near(pose) if self.phase == "feature" else self._far(pose)
+        d = float(out.info.get("displacement", math.inf)) if out.status == StepStatus.OK else math.inf
+        if self.phase == "feature":
+            cond = d < p.switch_threshold
+        else:  # no matches in phase two is no evidence of a large error: stay
+            cond = math.isfinite(d) and d > p.back_threshold
         self._streak = self._streak + 1 if cond else 0
-        if self._streak >= self.params.switch_steps:
+        if self._streak >= p.switch_steps:
             self.phase = "dense" if self.phase == "feature" else "feature"
             self.switch_count += 1
             self._streak = 0
-            log.info(
-                "two-phase law: switched to the %s phase (|t| %.4f m, %.2f deg)",
-                self.phase,
-                pose.translation_error_m,
-                pose.rotation_error_deg,
-            )
+            log.info("two-phase law: switched to the %s phase (median displacement %.4f)", self.phase, d)
 
-    def step(self, measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput:
+    def step(self, measurement: DepthFrame | CameraJointsView, reference: DepthFrame | None) -> LawOutput:
+        frame = frame_of(measurement)
         if reference is None:
             return LawOutput.hold(StepStatus.NO_REFERENCE, phase=self.phase)
-        if reference is not self._reference:  # a new target: start again with the feature phase
+        if reference is not self._reference:  # a new target: start again with phase one
             self.reset()
             self._reference = reference
-        info_f: dict[str, object] = {}
-        if self.phase == "feature":
-            out_f = self.feature.step(measurement, reference)
-            info_f = dict(out_f.info)
-            pose = _pose_of(out_f)
-            self._update_phase(pose)
+        feature_info: dict[str, Any] = {}
+        if self.phase == "feature" or self.params.monitor_in_dense:
+            out_f = self.phase_one.step(frame, reference)
+            feature_info = dict(out_f.info)
+            self._update_phase(out_f)
             if self.phase == "feature":
-                return _tag(out_f, self.phase, self.switch_count, info_f)
-        elif self.params.monitor_in_dense:
-            out_f = self.feature.step(measurement, reference)
-            info_f = dict(out_f.info)
-            self._update_phase(_pose_of(out_f))
-            if self.phase == "feature":
-                return _tag(out_f, self.phase, self.switch_count, info_f)
-        out = self.dense.step(measurement, reference)
-        return _tag(out, "dense", self.switch_count, info_f)
+                return _tag(out_f, self.phase, self.switch_count, feature_info)
+        out = self.dense.step(frame, reference)
+        return _tag(out, "dense", self.switch_count, feature_info)
 
 
-def _pose_of(out: LawOutput) -> FeaturePose:
-    m = out.info.get("pose") if out.status == StepStatus.OK else None
-    return FeaturePose(m, int(out.info.get("matches", 0)), int(out.info.get("inliers", 0)))  # type: ignore[arg-type]
-
-
-def _tag(out: LawOutput, phase: Phase, switches: int, feature_info: dict[str, object]) -> LawOutput:
+def _tag(out: LawOutput, phase: Phase, switches: int, feature_info: dict[str, Any]) -> LawOutput:
     info = {**feature_info, **out.info}
-    info.pop("pose", None)  # a matrix: the feature pose is summarised by feature_t_m / feature_r_deg
     info.update(phase=phase, phase_dense=int(phase == "dense"), switch_count=switches)
     return replace(out, info=info)

@@ -9,4 +9,5 @@ TARGETS: dict[str, str] = {
     "can": "depthservo.tools.bench.can_bus:run",
     "pbvs": "depthservo.tools.bench.pbvs:run",
     "ibvs": "depthservo.tools.bench.ibvs:run",
+    "two-phase": "depthservo.tools.bench.two_phase:run",
 }

@@ -8,18 +8,28 @@ from depthservo.tools.experiments.dense_servo.params import DenseServoParams
 
 
 class TwoPhaseParams(DenseServoParams):
-    """Large initial displacements (thesis sec. 4.3.1), kept within the Kinect's range."""
+    """Large initial displacements (thesis sec. 4.3.1), some with the target out of view.
 
-    translation_m: tuple[float, float] = Field((0.20, 0.30), description="range of |t| (m)")
-    rotation_deg: tuple[float, float] = Field((20.0, 30.0), description="range of the rotation angle (deg)")
-    max_fixation_offset: float = Field(
-        0.12, gt=0.0, le=1.0,
-        description="the target's centre stays within this normalised distance of the initial image "
-        "centre (the objects stay in view)",
+    Every ``out_of_view_every``-th seed (seed % n == 0) starts with nothing textured in the image
+    (no target object, poster or clutter: the thesis' search-mode case, fig. 3.3); the others
+    start with the targets' centroid inside the image, ``in_view_margin`` of its size away from
+    the borders.
+    """
+
+    translation_m: tuple[float, float] = Field((0.30, 0.60), description="range of |t| (m)")
+    rotation_deg: tuple[float, float] = Field((20.0, 45.0), description="range of the rotation angle (deg)")
+    out_of_view_every: int = Field(
+        4, ge=0, description="every n-th seed starts with the target out of view (0: never)"
+    )
+    in_view_margin: float = Field(
+        0.15, ge=0.0, lt=0.5, description="in-view starts: the targets' centroid this far inside the image"
     )
     max_approach_m: float = Field(
         0.05, ge=0.0,
         description="the initial camera is at most this much nearer the objects than the target camera "
         "(the target view is ~0.94 m away and the Kinect measures nothing nearer than 0.8 m)",
+    )
+    min_clearance_m: float = Field(
+        0.25, ge=0.0, description="the initial camera is at least this high above the table top (m)"
     )
     dense_only: bool = Field(False, description="phase two alone from the same start, for comparison")
