@@ -12,7 +12,6 @@ reached, and the raster would stall there until its budget ran out).
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -44,31 +43,28 @@ class BoundedScanPattern(ScanPattern):
         return self
 
     def waypoints(self, centre: FloatArray) -> list[FloatArray]:
-        """The raster around ``centre``: the first joint sweeps -span..+span (alternating), the
-        others step through their levels centre first (0, then -+ offsets growing), clipped."""
-        first, *rest = self.joints
-        grids = [
-            sorted(np.linspace(-s, s, self.levels), key=lambda x: (round(abs(x), 12), x))
-            if self.levels > 1 else [0.0]
-            for s in self.span_rad[1:]
-        ]
-        out: list[FloatArray] = []
-        for i, combo in enumerate(itertools.product(*grids) if rest else [()]):
-            for sign in ((-1.0, 1.0) if i % 2 == 0 else (1.0, -1.0)):
-                q = np.array(centre, dtype=np.float64)
-                if self.home is not None:
-                    q[: len(self.home)] = self.home
-                q[first] = centre[first] + sign * self.span_rad[0]
-                for j, offset in zip(rest, combo, strict=True):
-                    q[j] = centre[j] + offset
-                out.append(q)
+        """:meth:`ScanPattern.waypoints` with the levels of the other joints visited centre first
+        (0, then -+ offsets growing; the sweeps still alternate direction), clipped to the bounds."""
+        base = super().waypoints(centre)
+        n_rest = len(self.joints) - 1
+        if self.levels > 1 and n_rest:
+            # sweep k of the raster is combination k of the levels (row-major, one pair of waypoints
+            # each, the odd ones reversed): order the sweeps by the levels' distance to the centre
+            rank = sorted(range(self.levels), key=lambda j: (abs(2 * j - (self.levels - 1)), j))
+            pos = {j: r for r, j in enumerate(rank)}
+            sweeps = [base[2 * k : 2 * k + 2][:: 1 if k % 2 == 0 else -1] for k in range(len(base) // 2)]
+            order = sorted(
+                range(len(sweeps)),
+                key=lambda k: tuple(pos[int(j)] for j in np.unravel_index(k, (self.levels,) * n_rest)),
+            )
+            base = [q for i, k in enumerate(order) for q in sweeps[k][:: 1 if i % 2 == 0 else -1]]
         if self.bounds_rad is not None:
             idx = list(self.joints)
             lo = np.array([b[0] for b in self.bounds_rad])
             hi = np.array([b[1] for b in self.bounds_rad])
-            for q in out:
+            for q in base:
                 q[idx] = np.clip(q[idx], lo, hi)
-        return out
+        return base
 
 
 class WorkspaceSearchParams(SearchParams):

@@ -28,11 +28,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.controllers.base import LawOutput, StepStatus
-from depthservo.controllers.feature_matching import FeatureMatcher, FeatureParams, MatchSet
-from depthservo.controllers.feature_pbvs import check_views
+from depthservo.controllers.feature_matching import FeatureParams, MatchLaw, MatchSet
 from depthservo.controllers.ibvs import point_interaction_matrix
 from depthservo.controllers.task import Gain, InteractionMode
-from depthservo.hal.types import DepthFrame, Frame, Twist
+from depthservo.hal.types import Frame, Twist
 
 __all__ = ["FeatureIbvsLaw", "FeatureIbvsParams"]
 
@@ -53,23 +52,15 @@ class FeatureIbvsParams(BaseModel):
     min_inliers: int = Field(10, ge=3, description="fewer consistent matches gives status no_features")
 
 
-class FeatureIbvsLaw:
+class FeatureIbvsLaw(MatchLaw):
     """IBVS on the matched features with measured depths (see the module doc)."""
 
-    def __init__(
-        self, params: FeatureIbvsParams | None = None, matcher: FeatureMatcher | None = None
-    ) -> None:
-        self.params = params or FeatureIbvsParams()
-        self.matcher = matcher or FeatureMatcher(self.params.features)
-
-    def reset(self) -> None:
-        """Nothing is kept between steps but the target's features."""
+    Params = FeatureIbvsParams
+    params: FeatureIbvsParams
 
     def command(self, matches: MatchSet) -> LawOutput:
-        """The IBVS twist for one :class:`MatchSet` (NO_FEATURES without enough support)."""
+        """The IBVS twist for one :class:`MatchSet` (enough consistent matches)."""
         info: dict[str, object] = dict(matches.info())
-        if matches.inliers < self.params.min_inliers:
-            return LawOutput(StepStatus.NO_FEATURES, Twist.zero(Frame.CAMERA), info=info)
         # normalised image points x = X / Z = (u - cx) / fx of the back-projected keypoints
         s = matches.current_points[:, :2] / matches.current_points[:, 2:]
         s_star = matches.target_points[:, :2] / matches.target_points[:, 2:]
@@ -94,13 +85,3 @@ class FeatureIbvsLaw:
             StepStatus.OK, Twist(v, Frame.CAMERA), error_norm=displacement, info=info,
             inlier_fraction=matches.inliers / max(matches.salient, 1),
         )
-
-    def step(self, measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput:
-        bad = check_views(measurement, reference)
-        if bad is not None or reference is None:
-            return bad or LawOutput.hold(StepStatus.NO_REFERENCE)
-        try:
-            matches = self.matcher.match(measurement, reference, self.params.min_inliers)
-        except ValueError as exc:
-            return LawOutput.hold(StepStatus.MISMATCHED_INPUT, reason=str(exc))
-        return self.command(matches)

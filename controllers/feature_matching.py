@@ -22,8 +22,8 @@ whose match strength passes a threshold (sec. 3.1.4, "Deciding on salient featur
 
 :class:`FeatureMatcher` is pure apart from a cache of the target view's features (one extraction
 per reference frame); :meth:`FeatureMatcher.match` returns a :class:`MatchSet` that the phase-one
-laws (:mod:`~depthservo.controllers.feature_ibvs`, :mod:`~depthservo.controllers.feature_pbvs`)
-and the phase switch use.
+laws (:class:`MatchLaw`: :mod:`~depthservo.controllers.feature_ibvs`,
+:mod:`~depthservo.controllers.feature_pbvs`) and the phase switch use.
 """
 
 from __future__ import annotations
@@ -31,20 +31,22 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from depthservo.controllers.base import LawOutput, StepStatus
 from depthservo.hal.kinematics import so3_log
-from depthservo.hal.types import DepthFrame
+from depthservo.hal.types import DepthFrame, Frame, Twist
 
 __all__ = [
     "DEFAULT_MAX_DISTANCE",
     "FeatureMatcher",
     "FeatureParams",
+    "MatchLaw",
     "MatchSet",
     "ViewFeatures",
     "extract_features",
@@ -357,3 +359,44 @@ class FeatureMatcher:
             cur.detected, len(pairs), cur.pixels[sel[:, 0]], ref.pixels[sel[:, 1]], src[inl], dst[inl],
             pose, k.fx, k.fy,
         )
+
+
+class MatchLaw:
+    """A phase-one law: the salient matches of the current view against the target give a twist.
+
+    Subclasses set ``Params`` (a model with ``features`` and ``min_inliers``) and write
+    :meth:`command`. Views the law cannot use hold still with a status: no reference, no colour
+    image (``no_features``), different sizes (``mismatched_input``).
+    """
+
+    Params: ClassVar[type[BaseModel]]
+    params: Any
+
+    def __init__(self, params: BaseModel | None = None, matcher: FeatureMatcher | None = None) -> None:
+        self.params = params if params is not None else self.Params()
+        self.matcher = matcher or FeatureMatcher(self.params.features)
+
+    def reset(self) -> None:
+        """Nothing is kept between steps but the target's features."""
+
+    def command(self, matches: MatchSet) -> LawOutput:
+        raise NotImplementedError
+
+    def no_features(self, matches: MatchSet) -> LawOutput | None:
+        """Zero twist with status ``no_features`` when fewer than ``min_inliers`` matches agree."""
+        if matches.inliers < self.params.min_inliers:
+            return LawOutput(StepStatus.NO_FEATURES, Twist.zero(Frame.CAMERA), info=dict(matches.info()))
+        return None
+
+    def step(self, measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput:
+        if reference is None:
+            return LawOutput.hold(StepStatus.NO_REFERENCE)
+        if measurement.color is None or reference.color is None:
+            return LawOutput.hold(StepStatus.NO_FEATURES, reason="no colour image")
+        if measurement.depth.shape != reference.depth.shape:
+            return LawOutput.hold(StepStatus.MISMATCHED_INPUT)
+        try:
+            matches = self.matcher.match(measurement, reference, self.params.min_inliers)
+        except ValueError as exc:
+            return LawOutput.hold(StepStatus.MISMATCHED_INPUT, reason=str(exc))
+        return self.no_features(matches) or self.command(matches)

@@ -23,12 +23,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.controllers.base import LawOutput, StepStatus
-from depthservo.controllers.feature_matching import FeatureMatcher, FeatureParams, MatchSet
+from depthservo.controllers.feature_matching import FeatureParams, MatchLaw, MatchSet
 from depthservo.controllers.task import Gain
 from depthservo.hal.kinematics import so3_log
-from depthservo.hal.types import DepthFrame, Frame, Twist
+from depthservo.hal.types import Frame, Twist
 
-__all__ = ["FeaturePbvsLaw", "FeaturePbvsParams", "check_views"]
+__all__ = ["FeaturePbvsLaw", "FeaturePbvsParams"]
 
 log = logging.getLogger(__name__)
 
@@ -46,33 +46,16 @@ class FeaturePbvsParams(BaseModel):
     min_inliers: int = Field(10, ge=3, description="fewer consistent matches gives status no_features")
 
 
-def check_views(measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput | None:
-    """The hold output for views a feature law cannot use (None when they are fine)."""
-    if reference is None:
-        return LawOutput.hold(StepStatus.NO_REFERENCE)
-    if measurement.color is None or reference.color is None:
-        return LawOutput.hold(StepStatus.NO_FEATURES, reason="no colour image")
-    if measurement.depth.shape != reference.depth.shape:
-        return LawOutput.hold(StepStatus.MISMATCHED_INPUT)
-    return None
-
-
-class FeaturePbvsLaw:
+class FeaturePbvsLaw(MatchLaw):
     """PBVS on the pose fitted to the matched features (see the module doc)."""
 
-    def __init__(
-        self, params: FeaturePbvsParams | None = None, matcher: FeatureMatcher | None = None
-    ) -> None:
-        self.params = params or FeaturePbvsParams()
-        self.matcher = matcher or FeatureMatcher(self.params.features)
-
-    def reset(self) -> None:
-        """Nothing is kept between steps but the target's features."""
+    Params = FeaturePbvsParams
+    params: FeaturePbvsParams
 
     def command(self, matches: MatchSet) -> LawOutput:
-        """The PBVS twist for one :class:`MatchSet` (NO_FEATURES without enough support)."""
+        """The PBVS twist for one :class:`MatchSet` (enough consistent matches)."""
         info: dict[str, object] = dict(matches.info())
-        if matches.pose is None or matches.inliers < self.params.min_inliers:
+        if matches.pose is None:
             return LawOutput(StepStatus.NO_FEATURES, Twist.zero(Frame.CAMERA), info=info)
         r, t = matches.pose[:3, :3], matches.pose[:3, 3]
         thetau = so3_log(r)
@@ -85,13 +68,3 @@ class FeaturePbvsLaw:
             error_norm=float(np.linalg.norm(np.concatenate([t, thetau]))),
             inlier_fraction=matches.inliers / max(matches.salient, 1),
         )
-
-    def step(self, measurement: DepthFrame, reference: DepthFrame | None) -> LawOutput:
-        bad = check_views(measurement, reference)
-        if bad is not None or reference is None:
-            return bad or LawOutput.hold(StepStatus.NO_REFERENCE)
-        try:
-            matches = self.matcher.match(measurement, reference, self.params.min_inliers)
-        except ValueError as exc:
-            return LawOutput.hold(StepStatus.MISMATCHED_INPUT, reason=str(exc))
-        return self.command(matches)

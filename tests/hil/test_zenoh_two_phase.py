@@ -24,7 +24,9 @@ import yaml
 
 from depthservo.controllers.service import ControllerClient
 from depthservo.hal.config import TransportConfig, parse_rig
-from depthservo.hal.kinematics import so3_log
+from depthservo.hal.interfaces import Arm
+from depthservo.hal.kinematics import so3_log, transform_inverse
+from depthservo.hal.rig import build_rig
 from depthservo.hal.transport import wire
 from depthservo.hal.transport.session import open_session
 from depthservo.hal.types import CameraIntrinsics, DepthFrame
@@ -88,6 +90,18 @@ def _query(session: Any, key: str) -> Any:
     raise AssertionError(f"no reply on {key}")
 
 
+def _camera_pose(remote: dict[str, Any]) -> np.ndarray:
+    """base_T_camera of the served arm, read through its Zenoh proxy (another session)."""
+    watcher = json.loads(json.dumps(remote))
+    watcher["transport"].pop("listen")
+    watcher["name"] = "watcher"
+    watcher.pop("controller")
+    with build_rig(parse_rig(watcher)) as rig:
+        arm = rig["arm"]
+        assert isinstance(arm, Arm)
+        return arm.camera_pose().matrix
+
+
 def _ready(client: ControllerClient) -> bool:
     try:
         return client.status()["state"] == "stopped"
@@ -109,10 +123,11 @@ def test_two_phase_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) ->
         # meanwhile, the same experiment in-process (lockstep simulated time)
         local_config = parse_rig({**served, "transport": {"type": "local"}})
         assert local_config.experiment is not None
-        local = TwoPhaseExperiment(TwoPhaseParams.model_validate(local_config.experiment.params)).run(
-            RunContext(local_config, "<in-process>", None)
-        )
+        experiment = TwoPhaseExperiment(TwoPhaseParams.model_validate(local_config.experiment.params))
+        local = experiment.run(RunContext(local_config, "<in-process>", None))
         assert local.converged and local.success, local
+        assert experiment.setup is not None
+        goal_T_base = transform_inverse(experiment.setup.world_T_goal) @ experiment.setup.arm.world_T_base
         session = open_session(TransportConfig(connect=[zf.endpoint(port), zf.endpoint(ctl_port)]))
         try:
             assert zf.wait_for(ref_path.exists, 60.0, 0.05), (tmp_path / "server.log").read_text()[-2000:]
@@ -141,7 +156,7 @@ def test_two_phase_over_zenoh_reaches_the_in_process_accuracy(tmp_path: Path) ->
             assert final["state"] == "finished" and final["reason"] == "converged", final
             phases = {int(s.get("info", {}).get("phase_dense", 0)) for s in statuses if s.get("info")}
             assert phases == {0, 1}  # phase one, then phase two, over the wire too
-            t_err, r_err = _errors(np.array(_query(session, f"{ns}/truth/goal_T_camera")))
+            t_err, r_err = _errors(goal_T_base @ _camera_pose(remote))
         finally:
             session.close()
     t_local, r_local = local.final_translation_error_m, local.final_rotation_error_deg

@@ -4,8 +4,8 @@
 
 Sets the two-phase experiment up as the in-process run does (the reference colour + depth frame
 at the target view, then the seeded start), writes the reference to ``--reference-out`` (npz:
-depth, color, timestamp, sequence), and serves the rig's devices in real time; the ground-truth
-camera error c*_T_c is answered on ``<ns>/truth/goal_T_camera``. Never imported by library code.
+depth, color, timestamp, sequence), and serves the rig's devices in real time (the test reads
+where the camera ended up through the arm's proxy). Never imported by library code.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import numpy as np
 from depthservo.hal.config import load_rig
 from depthservo.hal.interfaces import Arm, DepthCamera
 from depthservo.hal.rig import build_rig
-from depthservo.hal.transport import wire
 from depthservo.hal.transport.server import RigServer
 from depthservo.hal.transport.session import open_session
 from depthservo.tools.experiments.two_phase.params import TwoPhaseParams
@@ -52,21 +51,12 @@ def main(argv: list[str] | None = None) -> int:
     ns = config.transport.namespace
     session = open_session(config.transport)
     server = RigServer(rig, session, namespace=ns)
-    truth = session.declare_queryable(f"{ns}/truth/goal_T_camera")
-
-    def on_tick() -> None:
-        while (q := truth.try_recv()) is not None:
-            with q:
-                payload = wire.encode_json(setup.goal_T_camera().tolist())
-                q.reply(f"{ns}/truth/goal_T_camera", bytes(payload))
-
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(json.dumps({"serving": ns, "reference": a.reference_out}), flush=True)
     try:
-        server.serve(stop, on_tick=on_tick)
+        server.serve(stop)
     finally:
-        truth.undeclare()
         server.close()
         session.close()
         rig.close()

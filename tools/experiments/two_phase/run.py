@@ -37,12 +37,13 @@ class TwoPhaseExperiment(DenseServoExperiment):
 
     def __init__(self, params: TwoPhaseParams | None = None) -> None:
         super().__init__(params or TwoPhaseParams())
-        self._setup: TwoPhaseSetup | None = None
+        #: the set-up of the last run (target view, start), kept for callers that compare runs
+        self.setup: TwoPhaseSetup | None = None
         self._phase1 = "image"
 
     def make_setup(self, rig: Any, arm: Arm, camera: DepthCamera) -> SimSetup:
-        self._setup = TwoPhaseSetup(rig, arm, camera, self.params)
-        return self._setup
+        self.setup = TwoPhaseSetup(rig, arm, camera, self.params)
+        return self.setup
 
     def adapt_law(self, law: Any) -> Any:
         tp = two_phase_law(law)
@@ -58,7 +59,7 @@ class TwoPhaseExperiment(DenseServoExperiment):
 
     def result(self, context: RunContext, result: RunResult, wall: float) -> TwoPhaseResult:
         base = summarise(result, self.params, wall)
-        setup = self._setup
+        setup = self.setup
         out = TwoPhaseResult(
             **asdict(base),
             **phase_fields(result, self.params.dense_only),  # type: ignore[arg-type]
