@@ -6,6 +6,7 @@
 #     pan-tilt and the WAM's base joint within the bounds below, until matches appear;
 #   phase two: dense depth-map servoing, once the median match displacement is below
 #     law.switch_threshold (px / f), back to phase one above law.back_threshold.
+#   5.1's threshold study: depthservo sweep ... --set controller.params.law.switch_threshold=...
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 3             # a start in view
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 0             # target out of view: search
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 3 --dense-only
@@ -28,15 +29,15 @@ controller:
   type: two_phase
   devices: {camera: camera, arm: arm}
   params:
-    law: {phase1: image, switch_threshold: 0.03, back_threshold: 0.08}
+    law: {phase1: image, switch_threshold: 0.03}   # back to phase one above 2.5 x that
     search:
       start_after_s: 0.3
-      budget_s: 30.0
+      budget_s: 40.0
       pattern:
         joints: [4, 0, 5]             # pan sweeps; WAM base joint and tilt step through levels
         span_rad: [0.9, 0.3, 0.4]     # around the joints where the target was lost
         levels: 3
-        rate_rad_s: 0.6
+        rate_rad_s: 0.8
         bounds_rad: [[-1.6, 1.6], [-1.0, 1.0], [-1.2, 1.2]]   # the workspace the scan may use
 experiment:
   type: two_phase

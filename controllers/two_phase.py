@@ -20,8 +20,9 @@ current scene are within the specified threshold", phase two takes over. Here: t
 distance of the consistent matches, in normalised units (px / f, so the threshold does not depend
 on the resolution), below ``switch_threshold`` for ``switch_steps`` consecutive steps. The thesis
 switches once; with hysteresis the law returns to phase one only if that distance grows above
-``back_threshold`` (> ``switch_threshold``) for ``switch_steps`` steps. In phase two the matches
-are still computed every step for that test unless ``monitor_in_dense`` is off.
+``back_threshold`` (> ``switch_threshold``; by default 2.5 times it) for ``switch_steps`` steps.
+In phase two the matches are still computed every step for that test unless ``monitor_in_dense``
+is off.
 
 Phase two, error minimisation (sec. 3.2): dense depth-map servoing
 (:class:`~depthservo.controllers.dense_depth.DenseDepthLaw`, v = -lambda (D L_Z)^+ D (Z - Z*),
@@ -74,17 +75,24 @@ class TwoPhaseParams(BaseModel):
     switch_threshold: float = Field(
         0.03, gt=0.0, description="to phase two below this median match displacement (px / f)"
     )
-    back_threshold: float = Field(
-        0.08, gt=0.0, description="back to phase one above this median match displacement (px / f)"
+    back_threshold: float | None = Field(
+        None, gt=0.0,
+        description="back to phase one above this median match displacement (px / f); "
+        "None: 2.5 x switch_threshold",
     )
     switch_steps: int = Field(3, ge=1, description="consecutive steps a switching condition must hold")
     monitor_in_dense: bool = Field(True, description="match features in phase two too (for the back switch)")
 
     @model_validator(mode="after")
     def _hysteresis(self) -> TwoPhaseParams:
-        if self.back_threshold <= self.switch_threshold:
+        if self.back_threshold is not None and self.back_threshold <= self.switch_threshold:
             raise ValueError("back_threshold must exceed switch_threshold (hysteresis)")
         return self
+
+    @property
+    def back_switch(self) -> float:
+        """The back-switch threshold in use (``back_threshold`` or 2.5 x ``switch_threshold``)."""
+        return self.back_threshold if self.back_threshold is not None else 2.5 * self.switch_threshold
 
 
 def frame_of(measurement: DepthFrame | CameraJointsView) -> DepthFrame:
@@ -140,7 +148,7 @@ class TwoPhaseLaw:
         if self.phase == "feature":
             cond = d < p.switch_threshold
         else:  # no matches in phase two is no evidence of a large error: stay
-            cond = math.isfinite(d) and d > p.back_threshold
+            cond = math.isfinite(d) and d > p.back_switch
         self._streak = self._streak + 1 if cond else 0
         if self._streak >= p.switch_steps:
             self.phase = "dense" if self.phase == "feature" else "feature"

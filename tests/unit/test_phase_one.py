@@ -179,7 +179,7 @@ def test_two_phase_switches_on_the_image_displacement_with_hysteresis(phase1: st
     )
     law = TwoPhaseLaw(TwoPhaseParams(phase1=phase1, switch_steps=2))  # type: ignore[arg-type]
     out = law.step(far, reference)
-    assert out.info["phase"] == "feature" and out.info["displacement"] > law.params.back_threshold
+    assert out.info["phase"] == "feature" and out.info["displacement"] > law.params.back_switch
     assert out.info["salient_matches"] >= out.info["inliers"] >= 10
     assert law.step(near, reference).info["phase"] == "feature"  # one step near: not yet
     out = law.step(near, reference)
