@@ -129,3 +129,13 @@ def test_run_command_writes_result_and_exit_code(tmp_path: Path) -> None:
     assert result["iterations"] == 3 and result["converged"] is False
     assert result["reason"] == "max_iterations" and result["phase1"] == "pose"
     assert result["phase_switch_iteration"] is None  # still in phase one
+
+
+def test_bench_two_phase_prints_its_figures() -> None:
+    proc = run_cli("bench", "two-phase", "--quick", "--json")
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("phase1_ms_640x480", "phase1_ms_320x240", "phase1_cpu_ms_640x480", "phase1_orb_ms_320x240",
+                "phase1_pose_ms_320x240", "load_average"):
+        assert figures[key] > 0, key
+    assert figures["inliers_320x240"] >= 30  # the step really matched the two views
