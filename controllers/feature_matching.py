@@ -40,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.controllers.base import LawOutput, StepStatus
 from depthservo.hal.kinematics import so3_log
-from depthservo.hal.types import DepthFrame, Frame, Twist
+from depthservo.hal.types import DepthFrame, FloatArray, Frame, Twist
 
 __all__ = [
     "DEFAULT_MAX_DISTANCE",
@@ -54,7 +54,6 @@ __all__ = [
     "rigid_fit",
 ]
 
-FloatArray = NDArray[np.float64]
 
 #: Default strength thresholds (largest descriptor distance of a salient match), chosen on the
 #: grasp scenes as the thesis did (sec. 5.1): OpenCV's SIFT descriptors have norm 512, so L2 320

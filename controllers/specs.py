@@ -7,9 +7,10 @@ Each spec turns a rig's devices into a :class:`~depthservo.controllers.controlle
 * ``two_phase``: salient features (search mode when there are none), then dense servoing
   (Hojaij, "Direct visual servoing for grasping using depth maps", MASc thesis, University of
   Waterloo 2013), camera on an arm;
-* ``pbvs_tracking``: sphere tracking with a time-of-flight camera on a pan-tilt (seed 002, PBVS,
-  equations 4-8);
-* ``ibvs_points``: IBVS on four marks with the depth measured per feature (seed 003, D-IBVS).
+* ``pbvs_tracking``: sphere tracking with a time-of-flight camera on a pan-tilt ("Using a 3D
+  time-of-flight range camera for visual tracking", PBVS, equations 4-8);
+* ``ibvs_points``: IBVS on four marks with the depth measured per feature ("Guidance of robot arms
+  using depth data from RGB-D camera", D-IBVS, equation 1).
 
 Default law settings are the ones that work on the seed experiments out of the box; the papers'
 own settings are one switch away where they differ (:func:`paper_dense_params`).

@@ -10,16 +10,16 @@ Backends implement the underscored abstract methods only; controllers use the pu
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import ClassVar, Self
+from typing import ClassVar, Protocol, Self
 
 import numpy as np
-from numpy.typing import NDArray
 
 from depthservo.hal.clock import Clock, WallClock
 from depthservo.hal.errors import CommandRejected, DepthServoError, EStopActive, LifecycleError
@@ -29,12 +29,15 @@ from depthservo.hal.safety import (
     CartesianLimits,
     EStop,
     JointLimits,
+    RampReference,
     Watchdog,
     validated_command,
+    validated_scalar,
 )
 from depthservo.hal.types import (
     CameraIntrinsics,
     DepthFrame,
+    FloatArray,
     Frame,
     ImuSample,
     JointState,
@@ -44,7 +47,6 @@ from depthservo.hal.types import (
 )
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 class LifecycleState(StrEnum):
@@ -65,6 +67,21 @@ class Health:
     last_error: str | None
     counters: dict[str, int] = field(default_factory=dict)
     estop: str | None = None
+
+    def replace(self, **changes: object) -> Health:
+        """A copy with some fields changed (state, last_error, counters, estop)."""
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready form (the ``health`` query of a served device)."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "state": self.state.value,
+            "last_error": self.last_error,
+            "counters": dict(self.counters),
+            "estop": self.estop,
+        }
 
 
 class Device(ABC):
@@ -133,8 +150,7 @@ class Device(ABC):
                 self.last_error = None
 
     def __enter__(self) -> Self:
-        self.connect()
-        self.activate()
+        activate_or_close(self)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -161,6 +177,13 @@ class Device(ABC):
     def health(self) -> Health:
         return Health(self.name, self.kind, self.state, self.last_error, dict(self.counters))
 
+    def mount_child(self, name: str, kind: str, parent_T_child: FloatArray) -> None:  # noqa: B027
+        """The rig mounts device ``name`` (a ``kind``) on this one at ``parent_T_child``.
+
+        Called by :func:`depthservo.hal.rig.build_rig` right after this device is built, once per
+        child in the rig file. Default: nothing to do (an arm takes its camera's hand-eye transform).
+        """
+
     def require_active(self) -> None:
         if self.state != LifecycleState.ACTIVE:
             raise LifecycleError(self.name, f"not active (state {self.state.value}); call activate()")
@@ -177,6 +200,21 @@ class Device(ABC):
 
     def _close(self) -> None:  # noqa: B027
         pass
+
+
+class _Activatable(Protocol):
+    def activate(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def activate_or_close(thing: _Activatable) -> None:
+    """``thing.activate()`` (a device, a rig); if that fails, ``thing.close()`` before raising."""
+    try:
+        thing.activate()
+    except BaseException:
+        thing.close()
+        raise
 
 
 class DepthCamera(Device):
@@ -220,8 +258,7 @@ class MotionDevice(Device):
         self._moving = False
 
     def health(self) -> Health:
-        h = super().health()
-        return Health(h.name, h.kind, h.state, h.last_error, h.counters, self.estop_latch.reason)
+        return super().health().replace(estop=self.estop_latch.reason)
 
     def estop(self, reason: str = "e-stop requested") -> None:
         """Latch the emergency stop and stop at once. Commands are refused until ``reset_estop``."""
@@ -272,6 +309,14 @@ class MotionDevice(Device):
             self._halt()
             raise
 
+    def _validated_scalar(self, what: str, value: object) -> float:
+        try:
+            return validated_scalar(self.name, what, value)
+        except CommandRejected:
+            self.count("rejected_commands")
+            self._halt()
+            raise
+
     @abstractmethod
     def _write_stop(self) -> None:
         """Command zero velocity / hold position now."""
@@ -289,8 +334,7 @@ class JointVelocityDevice(MotionDevice):
     ) -> None:
         super().__init__(name, clock, watchdog_timeout)
         self.limits = limits
-        self._last_qd = np.zeros(limits.dof)
-        self._last_cmd_time: float | None = None
+        self._ramp = RampReference(limits.dof, self.watchdog.timeout)
 
     def joint_state(self) -> JointState:
         return self._read_joint_state()
@@ -301,21 +345,20 @@ class JointVelocityDevice(MotionDevice):
             vec = self._validated("joint velocity", qd, self.limits.dof)
             self._check_command_allowed()
             now = self.clock.now()
-            dt = None if self._last_cmd_time is None else now - self._last_cmd_time
+            self._ramp.rest_window_s = self.watchdog.timeout
+            prev, dt = self._ramp.reference(now)
             q = self._read_joint_state().position
-            prev = self._last_qd if self._moving else np.zeros(self.limits.dof)
             limited, factor = self.limits.limit_velocity(vec, q, prev, dt)
             if factor < 1.0:
                 self.count("limited_commands")
             self._write_joint_velocity(limited)
-            self._last_qd = limited
-            self._last_cmd_time = now
+            self._ramp.sent(limited, now)
             self._moving = bool(np.any(limited != 0.0))
             self.watchdog.kick()
             return limited
 
     def _halt(self) -> None:
-        self._last_qd = np.zeros(self.limits.dof)
+        self._ramp.reset()
         super()._halt()
 
     def _write_stop(self) -> None:
@@ -347,7 +390,7 @@ class Arm(JointVelocityDevice):
         cartesian_limits: CartesianLimits | None = None,
         joint_limits: JointLimits | None = None,
     ) -> None:
-        limits = joint_limits or JointLimits(model.q_min, model.q_max, model.qd_max)
+        limits = joint_limits or model.joint_limits()
         super().__init__(name, limits, clock, watchdog_timeout)
         self.model = model
         self.cartesian_limits = cartesian_limits or CartesianLimits()
@@ -356,6 +399,11 @@ class Arm(JointVelocityDevice):
     def set_camera_mount(self, e_T_c: FloatArray) -> None:
         """Hand-eye transform: pose of the camera in the end-effector (flange) frame."""
         self.e_T_c = Pose(e_T_c, "end_effector", "camera").matrix.copy()
+
+    def mount_child(self, name: str, kind: str, parent_T_child: FloatArray) -> None:
+        """A depth camera mounted on the arm is on its flange: ``e_T_c`` is its mount transform."""
+        if kind == "depth_camera":
+            self.set_camera_mount(parent_T_child)
 
     def end_effector_pose(self) -> Pose:
         """base_T_e from the forward kinematics at the measured joint positions."""
@@ -418,11 +466,13 @@ class PanTilt(JointVelocityDevice):
         """Position mode: ramp to (pan, tilt) within the joint limits at ``speed`` (rad/s)."""
         with self._lock:
             target = self._validated("position", [pan, tilt], 2)
+            vmax = self.limits.qd_max
+            if speed is not None:
+                vmax = np.minimum(self._validated_scalar("move speed", speed), self.limits.qd_max)
             self._check_command_allowed()
             clipped = np.clip(target, self.limits.q_min, self.limits.q_max)
             if np.any(clipped != target):
                 self.count("limited_commands")
-            vmax = self.limits.qd_max if speed is None else np.minimum(abs(speed), self.limits.qd_max)
             self._moving = False
             self.watchdog.disarm()
             self._write_position(clipped, np.broadcast_to(vmax, (2,)).astype(np.float64))
@@ -444,10 +494,16 @@ class WheeledBase(MotionDevice):
         watchdog_timeout: float = DEFAULT_WATCHDOG_TIMEOUT_S,
         max_linear: float = 1.0,
         max_angular: float = 1.5,
+        max_linear_accel: float = 1.0,
+        max_angular_accel: float = 3.0,
     ) -> None:
         super().__init__(name, clock, watchdog_timeout)
         self.max_linear = max_linear
         self.max_angular = max_angular
+        #: (m/s^2, rad/s^2); defaults conservative (no KURT2 figure in REFERENCE.md): 1 m/s^2 takes the
+        #: base to its 1 m/s limit in 1 s
+        self.max_accel = np.array([max_linear_accel, max_angular_accel], dtype=np.float64)
+        self._ramp = RampReference(2, self.watchdog.timeout)
 
     def set_velocity(self, v: float, omega: float) -> tuple[float, float]:
         """Command (v m/s, omega rad/s), scaled by one factor to the limits; returns what was sent."""
@@ -457,16 +513,27 @@ class WheeledBase(MotionDevice):
             from depthservo.hal.safety import uniform_scale
 
             s = uniform_scale(cmd, np.array([self.max_linear, self.max_angular]))
-            if s < 1.0:
-                self.count("limited_commands")
             cmd = cmd * s
+            now = self.clock.now()
+            self._ramp.rest_window_s = self.watchdog.timeout
+            prev, dt = self._ramp.reference(now)
+            a = uniform_scale(cmd - prev, self.max_accel * max(dt, 0.0))
+            if a < 1.0:
+                cmd = prev + (cmd - prev) * a
+            if s < 1.0 or a < 1.0:
+                self.count("limited_commands")
             self._write_velocity(float(cmd[0]), float(cmd[1]))
+            self._ramp.sent(cmd, now)
             self._moving = bool(np.any(cmd != 0))
             self.watchdog.kick()
             return float(cmd[0]), float(cmd[1])
 
     def odometry(self) -> WheelOdometry:
         return self._read_odometry()
+
+    def _halt(self) -> None:
+        self._ramp.reset()
+        super()._halt()
 
     def _write_stop(self) -> None:
         self._write_velocity(0.0, 0.0)

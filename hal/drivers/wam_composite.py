@@ -11,30 +11,35 @@ shared bus: the 4-DoF WAM uses ids (node << 5) | node and 0x4xx groups, the Powe
 Safety is enforced once, by this composite (limits, NaN, watchdog, e-stop of hal.interfaces); the
 parts only carry the commands and their own device mechanisms (safety-module heartbeat, module
 watchdog, reply timeouts). A fault of either part is a fault of the whole arm.
+
+Both parts run on the composite's clock: threads in wall time, or lockstep on a
+:class:`~depthservo.hal.clock.SimClock` (``clock: {type: sim}``, virtual buses, simulated peers).
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Unpack
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from depthservo.hal.clock import Clock, SimClock, WallClock
+from depthservo.hal.drivers.can_common import check_lockstep_bus
 from depthservo.hal.drivers.powercube import PowerCubePanTilt
 from depthservo.hal.drivers.wam_puck import WamPuckArm
 from depthservo.hal.errors import DepthServoError, DeviceError
-from depthservo.hal.interfaces import Arm, LifecycleState
+from depthservo.hal.interfaces import Arm, Health, LifecycleState
+from depthservo.hal.rig import BuiltFromParams, DeviceContext, DeviceOptions
 from depthservo.hal.robot_models import wam4_pantilt
-from depthservo.hal.safety import DEFAULT_WATCHDOG_TIMEOUT_S, JointLimits
 from depthservo.hal.types import JointState
 
 log = logging.getLogger(__name__)
 
 
-class WamPanTiltArm(Arm):
+class WamPanTiltArm(BuiltFromParams, Arm):
     """WAM 4-DoF + PW70 pan-tilt as one 6-DoF arm (WAM pucks + PowerCube modules over CAN)."""
+
+    wall_time = False  # lockstep on a rig's SimClock (virtual bus only), threads on a wall clock
 
     class Params(BaseModel):
         model_config = ConfigDict(extra="forbid")
@@ -43,36 +48,30 @@ class WamPanTiltArm(Arm):
             default_factory=PowerCubePanTilt.Params, description="the pan-tilt driver"
         )
 
-    def __init__(
-        self,
-        name: str,
-        params: WamPanTiltArm.Params | None = None,
-        clock: Clock | None = None,
-        watchdog_timeout: float = DEFAULT_WATCHDOG_TIMEOUT_S,
-    ) -> None:
+    def __init__(self, name: str, params: Params | None = None, **options: Unpack[DeviceOptions]) -> None:
         p = params or WamPanTiltArm.Params()
-        self.wam = WamPuckArm(f"{name}.wam", p.wam)
-        self.pantilt = PowerCubePanTilt(f"{name}.pantilt", p.pantilt)
+        clock = options.get("clock")
+        self.wam = WamPuckArm(f"{name}.wam", p.wam, clock=clock)
+        self.pantilt = PowerCubePanTilt(f"{name}.pantilt", p.pantilt, clock=clock)
         q_min = np.concatenate([self.wam.limits.q_min, self.pantilt.limits.q_min])
         q_max = np.concatenate([self.wam.limits.q_max, self.pantilt.limits.q_max])
         qd_max = np.concatenate([self.wam.limits.qd_max, self.pantilt.limits.qd_max])
-        model = wam4_pantilt(q_min=q_min, q_max=q_max, qd_max=qd_max)
-        super().__init__(
-            name,
-            model,
-            clock if clock is not None else WallClock(),
-            watchdog_timeout,
-            joint_limits=JointLimits(model.q_min, model.q_max, model.qd_max),
-        )
+        super().__init__(name, wam4_pantilt(q_min=q_min, q_max=q_max, qd_max=qd_max), **options)
         self.params = p
         self.wam.cycle_hooks.append(self._supervise)
         self.pantilt.cycle_hooks.append(self._supervise)
 
     @classmethod
-    def build(cls, name: str, params: WamPanTiltArm.Params, ctx: Any) -> WamPanTiltArm:
-        if isinstance(ctx.clock, SimClock):
-            log.info("%s: CAN drivers run in wall time; the rig's simulated clock is not used", name)
-        return cls(name, params)
+    def build(cls, name: str, params: WamPanTiltArm.Params, context: DeviceContext) -> WamPanTiltArm:
+        """On the rig's clock: lockstep with ``clock: {type: sim}``, wall-time threads otherwise."""
+        check_lockstep_bus(context, name, params.wam.interface, "params.wam.interface")
+        check_lockstep_bus(context, name, params.pantilt.interface, "params.pantilt.interface")
+        return super().build(name, params, context)  # type: ignore[no-any-return]
+
+    @property
+    def lockstep(self) -> bool:
+        """True when both parts run their I/O in simulated time."""
+        return self.wam.lockstep and self.pantilt.lockstep
 
     @property
     def parts(self) -> tuple[WamPuckArm, PowerCubePanTilt]:
@@ -82,13 +81,13 @@ class WamPanTiltArm(Arm):
     def fault(self) -> DeviceError | None:
         return self.wam.fault or self.pantilt.fault
 
-    def health(self) -> Any:
+    def health(self) -> Health:
         h = super().health()
         counters = dict(h.counters)
         for part in self.parts:
             for key, value in part.counters.items():
                 counters[f"{part.name.rsplit('.', 1)[-1]}.{key}"] = value
-        return type(h)(h.name, h.kind, h.state, h.last_error, counters, h.estop)
+        return h.replace(counters=counters)
 
     # -- lifecycle -------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -143,7 +142,7 @@ class WamPanTiltArm(Arm):
         self.pantilt._write_joint_velocity(qd[4:])
 
     def _supervise(self) -> None:
-        """Called by both parts' I/O threads every cycle: propagate faults, run the watchdog."""
+        """Called by both parts' I/O cycles: propagate faults, run the watchdog."""
         if self.state != LifecycleState.ACTIVE:
             return
         fault = self.fault

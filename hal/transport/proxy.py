@@ -34,7 +34,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.hal.clock import Clock
 from depthservo.hal.config import TransportConfig
-from depthservo.hal.errors import ConfigError, DepthServoError, DeviceLost, DeviceTimeout, ProtocolError
+from depthservo.hal.errors import (
+    DepthServoError,
+    DeviceError,
+    DeviceLost,
+    DeviceTimeout,
+    LifecycleError,
+    ProtocolError,
+)
 from depthservo.hal.interfaces import (
     Arm,
     DepthCamera,
@@ -46,17 +53,23 @@ from depthservo.hal.interfaces import (
     WheeledBase,
 )
 from depthservo.hal.kinematics import DHChain, DHJoint
-from depthservo.hal.robot_models import MODELS
+from depthservo.hal.rig import DeviceContext
 from depthservo.hal.safety import CartesianLimits, JointLimits
 from depthservo.hal.transport import wire
 from depthservo.hal.transport.security import Signer
 from depthservo.hal.transport.server import command_topic
 from depthservo.hal.transport.session import DeviceKeys, open_session, signer_for
 from depthservo.hal.transport.wire import Kind
-from depthservo.hal.types import CameraIntrinsics, DepthFrame, ImuSample, JointState, WheelOdometry
+from depthservo.hal.types import (
+    CameraIntrinsics,
+    DepthFrame,
+    FloatArray,
+    ImuSample,
+    JointState,
+    WheelOdometry,
+)
 
 log = logging.getLogger(__name__)
-FloatArray = np.ndarray
 
 
 class RemoteParams(BaseModel):
@@ -85,7 +98,7 @@ class RemoteParams(BaseModel):
     )
 
 
-def session_resource(ctx: Any, transport: TransportConfig, params: RemoteParams) -> zenoh.Session:
+def session_resource(ctx: DeviceContext, transport: TransportConfig, params: RemoteParams) -> zenoh.Session:
     """One Zenoh session per rig and endpoint set, shared by the rig's proxies."""
     connect = params.connect if params.connect is not None else list(transport.connect)
     listen = params.listen if params.listen is not None else list(transport.listen)
@@ -100,8 +113,12 @@ def _close_session(session: zenoh.Session) -> None:
         log.debug("closing zenoh session: %s", exc)
 
 
-def chain_from_dict(d: dict[str, Any]) -> DHChain:
-    """Rebuild the served arm's DH chain from its description (``server.chain_to_dict``)."""
+def chain_from_dict(d: dict[str, Any], device: str = "zenoh") -> DHChain:
+    """Rebuild the served arm's DH chain from its description (``server.chain_to_dict``).
+
+    A description that does not rebuild is a :class:`ProtocolError`: the proxy never falls back
+    to a default model of the same name (its limits or geometry could differ from the arm's).
+    """
     try:
         joints = [
             DHJoint(
@@ -116,12 +133,27 @@ def chain_from_dict(d: dict[str, Any]) -> DHChain:
             for j in d["joints"]
         ]
         return DHChain(d["name"], joints, np.array(d["base_T_0"]), np.array(d["n_T_flange"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        name = d.get("name") if isinstance(d, dict) else None
-        if isinstance(name, str) and name in MODELS:
-            log.warning("arm model description unusable (%s); using the default %s", exc, name)
-            return MODELS[name]()
-        raise ProtocolError("zenoh", f"cannot rebuild the arm model: {exc}") from None
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise ProtocolError(
+            device, f"the served arm sent an unusable kinematic model ({type(exc).__name__}: {exc}); "
+            "is the server a compatible depthservo version?"
+        ) from None
+
+
+def remote_error(device: str, what: str, reply: object) -> DeviceError:
+    """The typed error of a query the server refused: the :class:`DeviceError` its reply names
+    (``LifecycleError``, ``EStopActive``, ...), else a plain DeviceError."""
+    if isinstance(reply, dict):
+        text, kind = str(reply.get("error", reply)), str(reply.get("type", ""))
+    else:
+        text, kind = str(reply), ""
+    known: dict[str, type[DeviceError]] = {}
+    todo: list[type[DeviceError]] = [DeviceError]
+    while todo:
+        cls = todo.pop()
+        known[cls.__name__] = cls
+        todo.extend(cls.__subclasses__())
+    return known.get(kind, DeviceError)(device, f"remote {what} refused: {text[:500]}")
 
 
 class RemoteLink:
@@ -243,10 +275,9 @@ class RemoteLink:
                 err_payload = reply.err.payload.to_bytes() if reply.err is not None else b""
                 try:
                     err = wire.decode_json(wire.decode(err_payload, source=self.name), self.name)
-                    text = err.get("error", err) if isinstance(err, dict) else err
                 except ProtocolError:
-                    text = err_payload[:200]
-                raise DepthServoError(f"{self.name}: remote {what} failed: {text}")
+                    err = {"error": repr(err_payload[:200])}
+                raise remote_error(self.name, what, err)
         except zenoh.ZError as exc:
             raise DeviceTimeout(self.name, f"query {key} failed: {exc}") from None
         raise DeviceTimeout(self.name, f"no reply to {key} within {timeout:.1f} s")
@@ -363,7 +394,7 @@ class _RemoteMixin:
     def _remote_transition(self, transition: str) -> None:
         reply = self.link.lifecycle(transition)
         if not reply.get("ok"):
-            raise DepthServoError(f"{self.name}: remote {transition} failed: {reply}")
+            raise LifecycleError(self.name, f"remote {transition} failed: {str(reply)[:500]}")
 
     def _connect(self) -> None:
         self.link.wait_alive(self.link.params.connect_timeout_s)
@@ -372,12 +403,23 @@ class _RemoteMixin:
         self.link.check()
         self._remote_transition("activate")
 
+    def _deactivate(self) -> None:
+        """The local hook (a motion device stops), then the served device unless closing."""
+        super()._deactivate()  # type: ignore[misc]
+        self._remote_deactivate()
+
     def _remote_deactivate(self) -> None:
         if self.link.alive and (not self._closing or self.link.params.deactivate_on_close):
             try:
                 self._remote_transition("deactivate")
             except DepthServoError as exc:
                 log.warning("%s: remote deactivate failed: %s", self.name, exc)
+
+    def recover(self) -> None:
+        """Leave ERROR here and on the served device (``recover`` there), once the cause is fixed."""
+        self.link.check()
+        self._remote_transition("recover")
+        super().recover()  # type: ignore[misc]
 
     def _close(self) -> None:
         self.link.close()
@@ -389,15 +431,23 @@ class _RemoteMixin:
     def health(self) -> Health:
         h: Health = super().health()  # type: ignore[misc]
         if self.link.lost:
-            return Health(
-                h.name,
-                h.kind,
-                LifecycleState.ERROR,
-                f"remote device {self.link.keys.base} lost",
-                h.counters,
-                h.estop,
-            )
+            lost = f"remote device {self.link.keys.base} lost"
+            return h.replace(state=LifecycleState.ERROR, last_error=lost)
         return h
+
+    @classmethod
+    def build(cls, name: str, params: RemoteParams, context: DeviceContext) -> Any:
+        """Reach the served device (liveliness, ``info`` query), then the proxy; the link is closed
+        again if the description is unusable. The proxy's own watchdog takes the rig's
+        ``watchdog_timeout_s`` (in place of the served device's in ``info``)."""
+        link, info = _link_for(name, params, context, cls.kind)  # type: ignore[attr-defined]
+        try:
+            factory: Any = cls
+            described = {**info, "watchdog_timeout_s": context.watchdog_timeout_s}
+            return factory(name, link, described, context.clock)
+        except BaseException:
+            link.close()
+            raise
 
     def remote_health(self) -> dict[str, Any]:
         """The served device's own health report (counters of rejected commands, ...)."""
@@ -406,7 +456,9 @@ class _RemoteMixin:
         return reply if isinstance(reply, dict) else {}
 
 
-def _link_for(name: str, params: RemoteParams, ctx: Any, kind: str) -> tuple[RemoteLink, dict[str, Any]]:
+def _link_for(
+    name: str, params: RemoteParams, ctx: DeviceContext, kind: str
+) -> tuple[RemoteLink, dict[str, Any]]:
     transport: TransportConfig = ctx.rig.transport
     session = session_resource(ctx, transport, params)
     keys = DeviceKeys(params.namespace or transport.namespace, params.device or name)
@@ -421,13 +473,11 @@ def _link_for(name: str, params: RemoteParams, ctx: Any, kind: str) -> tuple[Rem
     if not isinstance(info, dict) or info.get("kind") != kind:
         link.close()
         got = info.get("kind") if isinstance(info, dict) else info
-        raise ConfigError(ctx.source, f"devices.{name}.backend", f"{keys.base} is a {got!r}, not a {kind}")
+        raise ctx.error("backend", f"{keys.base} is a {got!r}, not a {kind}")
     if info.get("wire_version") != wire.WIRE_VERSION:
         link.close()
-        raise ConfigError(
-            ctx.source,
-            f"devices.{name}",
-            f"{keys.base} speaks wire version {info.get('wire_version')}, this build {wire.WIRE_VERSION}",
+        raise ctx.error(
+            "", f"{keys.base} speaks wire version {info.get('wire_version')}, this build {wire.WIRE_VERSION}"
         )
     return link, info
 
@@ -455,6 +505,9 @@ class _MotionMixin(_RemoteMixin):
         latch = self.estop_latch  # type: ignore[attr-defined]
         if latch.active:  # a restarted device latches again what this side still holds
             self.link.send(Kind.ESTOP, text=latch.reason or "e-stop")
+
+    def _write_stop(self) -> None:
+        self._send_stop()
 
     def _send_stop(self) -> None:
         if self.link.lost or not self.link.alive:
@@ -503,6 +556,14 @@ class _JointStateMixin(_MotionMixin):
         self.link.send(Kind.JOINT_VELOCITY, velocity=qd)
 
 
+def _watchdog(info: dict[str, Any]) -> float:
+    """The watchdog timeout of a motion proxy (the rig's, see ``build``)."""
+    try:
+        return float(info.get("watchdog_timeout_s", 0.1))
+    except (TypeError, ValueError):
+        return 0.1
+
+
 def _joint_limits(info: dict[str, Any], name: str) -> JointLimits:
     try:
         lim = info["limits"]
@@ -520,78 +581,45 @@ class RemoteArm(_JointStateMixin, Arm):
     """An arm served by another process (``depthservo serve``), reached over Zenoh."""
 
     def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
-        model = chain_from_dict(info["model"])
+        model = chain_from_dict(info.get("model"), name)  # type: ignore[arg-type]
         cl = info.get("cartesian_limits") or {}
         super().__init__(
             name,
             model,
             clock,
-            float(info.get("watchdog_timeout_s", 0.1)),
+            _watchdog(info),
             CartesianLimits(float(cl.get("linear_speed", 0.2)), float(cl.get("angular_speed", 0.7))),
             _joint_limits(info, name),
         )
         self._init_remote(link, info)
         self._init_joint_state()
 
-    @classmethod
-    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteArm:
-        link, info = _link_for(name, params, ctx, cls.kind)
-        return cls(name, link, info, ctx.clock)
-
-
-    def _write_stop(self) -> None:
-        self._send_stop()
-
-    def _deactivate(self) -> None:
-        super()._deactivate()
-        self._remote_deactivate()
-
 
 class RemotePanTilt(_JointStateMixin, PanTilt):
     """A pan-tilt unit served by another process, reached over Zenoh."""
 
     def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
-        super().__init__(name, _joint_limits(info, name), clock, float(info.get("watchdog_timeout_s", 0.1)))
+        super().__init__(name, _joint_limits(info, name), clock, _watchdog(info))
         self._init_remote(link, info)
         self._init_joint_state()
-
-    @classmethod
-    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemotePanTilt:
-        link, info = _link_for(name, params, ctx, cls.kind)
-        return cls(name, link, info, ctx.clock)
-
 
     def _write_position(self, target: FloatArray, speed: FloatArray) -> None:
         self.link.check()
         self.link.send(Kind.POSITION, position=target, speed=speed)
-
-    def _write_stop(self) -> None:
-        self._send_stop()
-
-    def _deactivate(self) -> None:
-        super()._deactivate()
-        self._remote_deactivate()
 
 
 class RemoteWheeledBase(_MotionMixin, WheeledBase):
     """A differential-drive base served by another process, reached over Zenoh."""
 
     def __init__(self, name: str, link: RemoteLink, info: dict[str, Any], clock: Clock | None = None) -> None:
-        super().__init__(
-            name,
-            clock,
-            float(info.get("watchdog_timeout_s", 0.1)),
-            float(info.get("max_linear", 1.0)),
-            float(info.get("max_angular", 1.5)),
-        )
+        try:
+            v_max, w_max = float(info.get("max_linear", 1.0)), float(info.get("max_angular", 1.5))
+        except (TypeError, ValueError) as exc:
+            raise ProtocolError(name, f"the device sent unusable speed limits: {exc}") from None
+        super().__init__(name, clock, _watchdog(info), v_max, w_max)
         self._init_remote(link, info)
         self._odo = _Latest()
         link.subscribe("odometry", lambda sample: self._odo.update(sample.payload.to_bytes()))
-
-    @classmethod
-    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteWheeledBase:
-        link, info = _link_for(name, params, ctx, cls.kind)
-        return cls(name, link, info, ctx.clock)
 
     def _read_odometry(self) -> WheelOdometry:
         self.link.check()
@@ -612,13 +640,6 @@ class RemoteWheeledBase(_MotionMixin, WheeledBase):
         self.link.check()
         self.link.send(Kind.BASE_VELOCITY, velocity=[v, omega])
 
-    def _write_stop(self) -> None:
-        self._send_stop()
-
-    def _deactivate(self) -> None:
-        super()._deactivate()
-        self._remote_deactivate()
-
 
 class RemoteDepthCamera(_RemoteMixin, DepthCamera):
     """A depth camera served by another process, reached over Zenoh.
@@ -636,11 +657,6 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
         self._frame = _Latest()
         self._returned = 0
         link.subscribe("depth", self._on_frame)
-
-    @classmethod
-    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteDepthCamera:
-        link, info = _link_for(name, params, ctx, cls.kind)
-        return cls(name, link, info, ctx.clock)
 
     def _parse_intrinsics(self, info: dict[str, Any]) -> CameraIntrinsics:
         try:
@@ -705,7 +721,8 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
                 if not ok:
                     raise DeviceTimeout(self.name, f"no new frame within {wait:.2f} s")
                 payload, self._returned = self._frame.payload, self._frame.count
-            assert payload is not None
+            if payload is None:  # count > returned implies a payload; never here
+                continue
             try:
                 msg = wire.decode(
                     payload,
@@ -730,9 +747,6 @@ class RemoteDepthCamera(_RemoteMixin, DepthCamera):
                 continue
             return frame
 
-    def _deactivate(self) -> None:
-        self._remote_deactivate()
-
 
 class RemoteImu(_RemoteMixin, Imu):
     """An IMU served by another process; ``read()`` drains the samples received since the last call."""
@@ -745,11 +759,6 @@ class RemoteImu(_RemoteMixin, Imu):
         self._samples: deque[ImuSample] = deque()
         self._imu_lock = threading.Lock()
         link.subscribe("imu", self._on_samples)
-
-    @classmethod
-    def build(cls, name: str, params: RemoteParams, ctx: Any) -> RemoteImu:
-        link, info = _link_for(name, params, ctx, cls.kind)
-        return cls(name, link, info, ctx.clock)
 
     def _on_samples(self, sample: zenoh.Sample) -> None:
         try:
@@ -775,9 +784,6 @@ class RemoteImu(_RemoteMixin, Imu):
             out = list(self._samples)
             self._samples.clear()
         return out
-
-    def _deactivate(self) -> None:
-        self._remote_deactivate()
 
 
 REMOTE_CLASSES: dict[str, type[Device]] = {
