@@ -88,7 +88,9 @@ class FeatureParams(BaseModel):
     )
     inlier_threshold_m: float = Field(0.015, gt=0.0, description="RANSAC inlier distance |R P + t - P*| (m)")
     ransac_iterations: int = Field(200, ge=1, description="RANSAC 3-point samples")
-    ransac_seed: int = Field(0, ge=0, description="seed of the RANSAC sampler (reproducible steps)")
+    seed: int = Field(
+        0, ge=0, description="seed of the RANSAC sampler and of FLANN's randomised trees (reproducible steps)"
+    )
 
     @property
     def strength_threshold(self) -> float:
@@ -306,6 +308,7 @@ class FeatureMatcher:
             self._ref_frame = reference
             self._index = None
             if len(self._ref) >= 2:
+                cv2.setRNGSeed(self.params.seed)  # FLANN's randomised k-d trees: the same every run
                 self._index = _matcher(self.params)
                 self._index.add([self._ref.descriptors])
                 self._index.train()
@@ -350,7 +353,7 @@ class FeatureMatcher:
             return MatchSet(cur.detected, len(pairs), empty2, empty2, empty3, empty3, None, k.fx, k.fy)
         src, dst = cur.points[pairs[:, 0]], ref.points[pairs[:, 1]]
         pose, inl = ransac_rigid(src, dst, p.inlier_threshold_m, p.ransac_iterations,
-                                 np.random.default_rng(p.ransac_seed))
+                                 np.random.default_rng(p.seed))
         if pose is None or int(inl.sum()) < min_inliers:
             return MatchSet(cur.detected, len(pairs), empty2, empty2, empty3, empty3, None, k.fx, k.fy)
         sel = pairs[inl]

@@ -9,7 +9,9 @@ The timing follows the rig's clock, so that the choice is explicit in the rig fi
 * ``clock: {type: wall}`` -> real time: the drivers' I/O threads, a peer thread, and the simulated
   world stepping itself at wall-clock pace (the peers only forward commands to its devices).
 
-:func:`serve_powercube_modules` is what the PBVS app of seed 002 runs around its simulated PW70.
+:func:`serve_powercube_modules` is what the PBVS app of seed 002 runs around its simulated PW70;
+:func:`serve_wam_pantilt` (WAM pucks and the wrist PowerCube modules around a simulated WAM +
+pan-tilt) what the two-phase experiment of seed 001 runs around its simulated arm.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from typing import Any
 
 from depthservo.hal.clock import SimClock
 from depthservo.hal.errors import ConfigError
-from depthservo.hal.interfaces import JointVelocityDevice, PanTilt
+from depthservo.hal.interfaces import Arm, JointVelocityDevice, PanTilt
 from depthservo.sim_backends.peers.can_runner import CanPeer, CanPeerRunner
 from depthservo.sim_backends.peers.joint_models import DeviceJoints
 from depthservo.sim_backends.peers.powercube_peer import PowerCubePeer
+from depthservo.sim_backends.peers.wam_peer import WamPeer
 
 log = logging.getLogger(__name__)
 
@@ -100,3 +103,60 @@ def serve_powercube_modules(
             if dev is not body and isinstance(dev, PanTilt):
                 dev.close()
         runner.stop()
+
+
+@contextmanager
+def serve_wam_pantilt(
+    rig: Any,
+    serve: str,
+    interface: str,
+    channel: str,
+    pan_tilt_ids: Sequence[int] = (12, 13),
+    *,
+    max_acc: float = 8.0,
+    heartbeat_timeout_s: float = 0.1,
+    watchdog_timeout_s: float = 0.1,
+    substep_s: float = 0.002,
+    key: str = "simulated_arm",
+) -> Iterator[tuple[CanPeerRunner, CanPeerRunner]]:
+    """Simulated WAM pucks 1-4 (with the safety module) and the wrist pan-tilt's PowerCube modules
+    on ``interface:channel``, moving joints 1-4 and 5-6 of the rig device ``serve`` (a simulated
+    WAM 4-DoF + pan-tilt, ``sim.wam_pantilt``), while the block runs: what the
+    ``wam.pantilt_composite`` driver talks to in simulation.
+
+    The modules take the device's pan and tilt limits; the pucks use the driver's default
+    transmission. On leaving, the rig's other arms (the drivers) are closed before the peers go
+    away, so that the host stops commanding first.
+    """
+    if serve not in rig.devices:
+        raise ConfigError(rig.context.source, f"{key}.serve", f"{serve!r} is not a device of this rig")
+    body = rig[serve]
+    if not isinstance(body, Arm) or body.limits.dof != 6:
+        raise ConfigError(
+            rig.context.source, f"{key}.serve", f"{serve!r} must be a simulated 6-joint WAM + pan-tilt arm"
+        )
+    body.connect()
+    body.activate()
+    lim = body.limits
+    joints_wam = DeviceJoints(body, indices=[0, 1, 2, 3])
+    joints_pt = DeviceJoints(body, indices=[4, 5], share_with=joints_wam)
+    pucks = WamPeer(joints_wam, heartbeat_timeout_s=heartbeat_timeout_s, substep_s=substep_s)
+    modules = PowerCubePeer(
+        list(pan_tilt_ids), joints_pt, min_pos=lim.q_min[4:].tolist(), max_pos=lim.q_max[4:].tolist(),
+        max_vel=lim.qd_max[4:].tolist(), max_acc=max_acc, watchdog_timeout_s=watchdog_timeout_s,
+        substep_s=substep_s,
+    )
+    runners = (
+        peer_runner(rig, pucks, interface, channel, f"{serve}-pucks", tick_s=substep_s).start(),
+        peer_runner(rig, modules, interface, channel, f"{serve}-modules", tick_s=substep_s).start(),
+    )
+    log.info("simulated WAM pucks and PowerCube modules %s on %s:%s move %s (%s)", list(pan_tilt_ids),
+             interface, channel, serve, "lockstep" if runners[0].lockstep else "real time")
+    try:
+        yield runners
+    finally:
+        for dev in rig.devices.values():  # the host stops commanding before the peers go away
+            if dev is not body and isinstance(dev, Arm):
+                dev.close()
+        for runner in runners:
+            runner.stop()

@@ -41,6 +41,7 @@ class TwoPhaseResult(DenseServoResult):
     dense_iterations: int = 0
     searches: int = 0
     search_time_s: float = 0.0
+    protocol_path: bool = False
 
     def summary(self) -> dict[str, object]:
         return asdict(self)

@@ -2,9 +2,30 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.tools.experiments.dense_servo.params import DenseServoParams
+
+
+class SimulatedArm(BaseModel):
+    """Simulated WAM pucks and PowerCube modules served in this process around a simulated WAM +
+    pan-tilt (the rig's ``wam.pantilt_composite`` driver talks to them over CAN).
+
+    The peers (depthservo.sim_backends.peers: wam_peer, powercube_peer) answer the driver's frames on
+    ``interface``/``channel`` and move the joints of the rig device ``serve`` (a ``sim.wam_pantilt``
+    carrying the camera), in lockstep on a ``clock: {type: sim}`` rig. On the real arm: drop this
+    and the ``serve`` device.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    serve: str = Field(description="rig device (a simulated WAM + pan-tilt) whose joints the peers move")
+    interface: str = Field("virtual", description="python-can interface of the peers (as the driver's)")
+    channel: str = Field("wam_two_phase", description="bus channel (as the driver's)")
+    pan_tilt_ids: tuple[int, int] = Field((12, 13), description="PowerCube ids of the pan and tilt modules")
+    heartbeat_timeout_s: float = Field(0.1, gt=0.0, description="the safety module's heartbeat timeout (s)")
+    watchdog_timeout_s: float = Field(0.1, gt=0.0, description="the PowerCube modules' watchdog (s)")
+    substep_s: float = Field(0.002, gt=0.0, le=0.01, description="the peers' integration step (s)")
 
 
 class TwoPhaseParams(DenseServoParams):
@@ -33,3 +54,6 @@ class TwoPhaseParams(DenseServoParams):
         0.25, ge=0.0, description="the initial camera is at least this high above the table top (m)"
     )
     dense_only: bool = Field(False, description="phase two alone from the same start, for comparison")
+    simulated_arm: SimulatedArm | None = Field(
+        None, description="serve simulated WAM pucks and pan-tilt modules around a simulated arm (CAN rigs)"
+    )

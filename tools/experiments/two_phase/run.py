@@ -1,24 +1,29 @@
 """The seed-001 experiment: target view, large start error (the target sometimes out of view),
-search, targeted and dense modes back to it."""
+search, targeted and dense modes back to it -- on the simulated arm directly, or through the WAM's
+CAN protocol (``wam.pantilt_composite`` against simulated pucks and PowerCube modules)."""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
+from depthservo.controllers.controller import controller_params, controller_spec, role_devices
 from depthservo.controllers.dense_depth import DenseDepthLaw
 from depthservo.controllers.loop import RunResult
 from depthservo.controllers.search import SearchLaw
 from depthservo.controllers.two_phase import FrameLaw, TwoPhaseLaw
+from depthservo.hal.errors import ConfigError
 from depthservo.hal.interfaces import Arm, DepthCamera
+from depthservo.hal.rig import Rig, build_rig
 from depthservo.tools.experiments.base import RunContext
 from depthservo.tools.experiments.dense_servo import report as dense_report
 from depthservo.tools.experiments.dense_servo.metrics import summarise
-from depthservo.tools.experiments.dense_servo.run import DenseServoExperiment
-from depthservo.tools.experiments.dense_servo.setup import SimSetup
 from depthservo.tools.experiments.two_phase import report
 from depthservo.tools.experiments.two_phase.metrics import TwoPhaseResult, phase_fields
-from depthservo.tools.experiments.two_phase.params import TwoPhaseParams
+from depthservo.tools.experiments.two_phase.params import SimulatedArm, TwoPhaseParams
 from depthservo.tools.experiments.two_phase.setup import TwoPhaseSetup
 
 
@@ -28,24 +33,37 @@ def two_phase_law(law: Any) -> TwoPhaseLaw | None:
     return inner if isinstance(inner, TwoPhaseLaw) else None
 
 
-class TwoPhaseExperiment(DenseServoExperiment):
+@contextmanager
+def simulated_arm(rig: Rig, sim: SimulatedArm | None) -> Iterator[Arm | None]:
+    """The simulated arm the peers move (for the set-up's teleports), with its peers served while
+    the block runs; None (nothing served) on a rig without ``simulated_arm``."""
+    if sim is None:
+        yield None
+        return
+    from depthservo.sim_backends.peers.serving import serve_wam_pantilt
+
+    with serve_wam_pantilt(
+        rig, sim.serve, sim.interface, sim.channel, sim.pan_tilt_ids,
+        heartbeat_timeout_s=sim.heartbeat_timeout_s, watchdog_timeout_s=sim.watchdog_timeout_s,
+        substep_s=sim.substep_s, key="experiment.params.simulated_arm",
+    ):
+        yield cast(Arm, rig[sim.serve])
+
+
+class TwoPhaseExperiment:
     """Seed 001 (see the package doc). ``dense_only`` runs phase two alone from the same start."""
 
     controller_types: ClassVar[tuple[str, ...]] = ("two_phase",)
     Params: ClassVar[type[TwoPhaseParams]] = TwoPhaseParams
-    params: TwoPhaseParams
 
     def __init__(self, params: TwoPhaseParams | None = None) -> None:
-        super().__init__(params or TwoPhaseParams())
+        self.params = params or TwoPhaseParams()
         #: the set-up of the last run (target view, start), kept for callers that compare runs
         self.setup: TwoPhaseSetup | None = None
         self._phase1 = "image"
 
-    def make_setup(self, rig: Any, arm: Arm, camera: DepthCamera) -> SimSetup:
-        self.setup = TwoPhaseSetup(rig, arm, camera, self.params)
-        return self.setup
-
     def adapt_law(self, law: Any) -> Any:
+        """The law the run uses: the controller's, or its phase two alone (``dense_only``)."""
         tp = two_phase_law(law)
         if tp is not None:
             self._phase1 = tp.params.phase1
@@ -53,8 +71,37 @@ class TwoPhaseExperiment(DenseServoExperiment):
             return FrameLaw(DenseDepthLaw(tp.params.dense))
         return law
 
+    def execute(self, context: RunContext) -> tuple[RunResult, float]:
+        """Build the rig (serving the simulated peers of a CAN rig), set up, servo; the run and its
+        wall time. The set-up moves the simulated arm (the peers' body on a CAN rig); the
+        controller commands its own ``arm`` device (the driver on a CAN rig)."""
+        config, source = context.config, context.source
+        if self.params.occlusion:
+            raise ConfigError(
+                source, "experiment.params.occlusion", "the two-phase experiment has no occlusion script"
+            )
+        spec = controller_spec(config, source)
+        cparams = controller_params(spec, config, source)
+        wall0 = time.perf_counter()
+        rig = build_rig(config, source=source)
+        try:
+            with simulated_arm(rig, self.params.simulated_arm) as body:
+                rig.activate()
+                devices = role_devices(spec, config, rig.devices, source)
+                task = spec.build(cparams, devices)
+                task.law = self.adapt_law(task.law)
+                arm, camera = cast(Arm, devices["arm"]), cast(DepthCamera, devices["camera"])
+                self.setup = setup = TwoPhaseSetup(rig, body or arm, camera, self.params)
+                reference = setup.take_reference()
+                setup.go_to_start()
+                loop = task.loop(rig.clock, pose_error=setup.goal_T_camera, observers=list(context.observers))
+                result = loop.run(reference, stop=context.stop.is_set)
+        finally:
+            rig.close()
+        return result, time.perf_counter() - wall0
+
     def run(self, context: RunContext) -> TwoPhaseResult:
-        result, _, _, wall = self.execute(context)
+        result, wall = self.execute(context)
         return self.result(context, result, wall)
 
     def result(self, context: RunContext, result: RunResult, wall: float) -> TwoPhaseResult:
@@ -66,6 +113,7 @@ class TwoPhaseExperiment(DenseServoExperiment):
             phase1=self._phase1,
             layout=str(setup.scene.info.get("layout", setup.scene.name)) if setup else "",
             target_in_view_at_start=setup.start_in_view if setup else True,
+            protocol_path=self.params.simulated_arm is not None,
         )
         if context.out is not None:
             dense_report.write_result(context.out, out.summary(), result)
