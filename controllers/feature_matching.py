@@ -176,9 +176,9 @@ def _gray(color: NDArray[np.uint8]) -> NDArray[np.uint8]:
 
 def _detector(params: FeatureParams, size: tuple[int, int]) -> Any:
     if params.detector == "sift":
-        return cv2.SIFT_create(nfeatures=params.n_features, contrastThreshold=params.sift_contrast_threshold)
+        return cv2.SIFT.create(nfeatures=params.n_features, contrastThreshold=params.sift_contrast_threshold)
     edge = max(4, min(31, min(size) // 8))
-    return cv2.ORB_create(
+    return cv2.ORB.create(
         nfeatures=params.n_features, fastThreshold=params.orb_fast_threshold, edgeThreshold=edge,
         patchSize=edge,
     )

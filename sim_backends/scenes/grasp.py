@@ -69,8 +69,8 @@ def _checkerboard(rng: np.random.Generator, size: int = 256) -> NDArray[np.uint8
 
 def _noise_texture(rng: np.random.Generator, size: int = 256) -> NDArray[np.uint8]:
     base = rng.random((size // 8, size // 8, 3)).astype(np.float32)
-    img = cv2.resize(base, (size, size), interpolation=cv2.INTER_CUBIC)
-    img = np.clip(img * 255.0, 0, 255).astype(np.uint8)
+    smooth = cv2.resize(base, (size, size), interpolation=cv2.INTER_CUBIC)
+    img: NDArray[np.uint8] = np.clip(smooth * 255.0, 0, 255).astype(np.uint8)
     # a few high-contrast blobs and lines: corners for feature detectors
     for _ in range(12):
         centre = (int(rng.integers(0, size)), int(rng.integers(0, size)))

@@ -28,7 +28,7 @@ def _box_surface(half_extents: tuple[float, float, float], n: int = 5) -> FloatA
             pts[:, axis] = side
             pts[:, (axis + 1) % 3], pts[:, (axis + 2) % 3] = a, b
             faces.append(pts)
-    return np.vstack(faces) * np.asarray(half_extents)
+    return np.asarray(np.vstack(faces) * np.asarray(half_extents), dtype=np.float64)
 
 
 def object_points(scene: Scene, names: list[str]) -> FloatArray:
