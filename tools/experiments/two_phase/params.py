@@ -53,7 +53,9 @@ class TwoPhaseParams(DenseServoParams):
     min_clearance_m: float = Field(
         0.25, ge=0.0, description="the initial camera is at least this high above the table top (m)"
     )
-    dense_only: bool = Field(False, description="phase two alone from the same start, for comparison")
+    dense_only: bool = Field(
+        False, description="phase two alone from the same start, with the dense controller's iteration budget"
+    )
     simulated_arm: SimulatedArm | None = Field(
         None, description="serve simulated WAM pucks and pan-tilt modules around a simulated arm (CAN rigs)"
     )

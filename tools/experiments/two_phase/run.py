@@ -14,6 +14,7 @@ from depthservo.controllers.controller import controller_params, controller_spec
 from depthservo.controllers.dense_depth import DenseDepthLaw
 from depthservo.controllers.loop import RunResult
 from depthservo.controllers.search import SearchLaw
+from depthservo.controllers.specs import dense_policy
 from depthservo.controllers.two_phase import FrameLaw, TwoPhaseLaw
 from depthservo.hal.errors import ConfigError
 from depthservo.hal.interfaces import Arm, DepthCamera
@@ -90,6 +91,11 @@ class TwoPhaseExperiment:
                 devices = role_devices(spec, config, rig.devices, source)
                 task = spec.build(cparams, devices)
                 task.law = self.adapt_law(task.law)
+                if self.params.dense_only:  # the dense law alone gets the dense controller's budget
+                    own = dense_policy()
+                    task.policy = task.policy.model_copy(
+                        update={"max_iterations": own.max_iterations, "time_budget_s": own.time_budget_s}
+                    )
                 arm, camera = cast(Arm, devices["arm"]), cast(DepthCamera, devices["camera"])
                 self.setup = setup = TwoPhaseSetup(rig, body or arm, camera, self.params)
                 reference = setup.take_reference()
