@@ -35,10 +35,10 @@ controller:
       budget_s: 40.0
       pattern:
         joints: [4, 0, 5]             # pan sweeps; WAM base joint and tilt step through levels
-        span_rad: [0.9, 0.3, 0.4]     # around the joints where the target was lost
+        span_rad: [1.0, 0.35, 0.75]     # around the joints where the target was lost
         levels: 3
-        rate_rad_s: 0.8
-        bounds_rad: [[-1.6, 1.6], [-1.0, 1.0], [-1.2, 1.2]]   # the workspace the scan may use
+        rate_rad_s: 1.0
+        bounds_rad: [[-2.5, 2.5], [-1.5, 1.5], [-1.9, 1.9]]   # the workspace the scan may use
 experiment:
   type: two_phase
   # starts 30-60 cm / 20-45 deg away; every 4th seed with the target out of view

@@ -45,10 +45,10 @@ controller:
       budget_s: 40.0
       pattern:
         joints: [4, 0, 5]
-        span_rad: [0.9, 0.3, 0.4]
+        span_rad: [1.0, 0.35, 0.75]
         levels: 3
-        rate_rad_s: 0.8
-        bounds_rad: [[-1.6, 1.6], [-1.0, 1.0], [-1.2, 1.2]]
+        rate_rad_s: 1.0
+        bounds_rad: [[-2.5, 2.5], [-1.5, 1.5], [-1.9, 1.9]]
 experiment:
   type: two_phase
   params:

@@ -156,19 +156,19 @@ def tuned_two_phase_params() -> TwoPhaseParams:
 
 def wam_search() -> WorkspaceSearchParams:
     """Search mode of the WAM + wrist pan-tilt (joints 0-3 the WAM, 4 pan, 5 tilt; thesis sec.
-    3.1.5): the pan sweeps +-0.9 rad around where the target was lost, for three tilt levels
-    (0, -+0.4 rad) at each of three levels of the WAM's base joint (0, -+0.3 rad), at 0.8 rad/s,
-    within the bounds (the whole raster takes about 25 s); 40 s of it at most. Rigs state their
-    own (controller.params.search)."""
+    3.1.5): the pan sweeps +-1.0 rad around where the target was lost, for three tilt levels
+    (0, -+0.75 rad: one vertical field of view of the Kinect apart) at each of three levels of the
+    WAM's base joint (0, -+0.35 rad), at 1 rad/s, within the bounds (the whole raster takes about
+    30 s); 40 s of it at most. Rigs state their own (controller.params.search)."""
     return WorkspaceSearchParams(
         start_after_s=0.3,
         budget_s=40.0,
         pattern=BoundedScanPattern(
             joints=(4, 0, 5),
-            span_rad=(0.9, 0.3, 0.4),
+            span_rad=(1.0, 0.35, 0.75),
             levels=3,
-            rate_rad_s=0.8,
-            bounds_rad=((-1.6, 1.6), (-1.0, 1.0), (-1.2, 1.2)),
+            rate_rad_s=1.0,
+            bounds_rad=((-2.5, 2.5), (-1.5, 1.5), (-1.9, 1.9)),
         ),
     )
 
