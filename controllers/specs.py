@@ -184,6 +184,7 @@ class TwoPhaseController:
     depth servoing near it. The measurement carries the arm's joints for the search raster."""
 
     roles: ClassVar[dict[str, str]] = {"camera": "depth_camera", "arm": "arm"}
+    registered_depth_roles: ClassVar[tuple[str, ...]] = ("camera",)  # features: depth at colour pixels
 
     class Params(BaseModel):
         """``law.dense`` starts from the tuned dense settings: keys given in the rig override
@@ -318,6 +319,7 @@ class IbvsPointsController:
     """``ibvs_points``: v_c = -lambda L^+ (s - s*) on four tracked marks (D-IBVS, equation 1)."""
 
     roles: ClassVar[dict[str, str]] = {"camera": "depth_camera", "arm": "arm"}
+    registered_depth_roles: ClassVar[tuple[str, ...]] = ("camera",)  # marks: depth at colour pixels
 
     class Params(BaseModel):
         model_config = ConfigDict(extra="forbid")

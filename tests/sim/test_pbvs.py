@@ -96,13 +96,33 @@ def test_regulates_the_paper_offsets_in_under_half_a_second() -> None:
     assert result.control_rate_hz >= 30.0  # the camera's 30.3 Hz, in lockstep time
     # the paper: no overshoot. With the PW70's 8 rad/s^2 acceleration limit (enforced by the safety
     # layer) the sphere crosses the axis by a fraction of a degree, inside the 0.02 rad hold band
+    # (the true offsets; the measured ones also cross by a few mrad of detection noise)
     assert result.overshoot_rad < BAND
+    assert result.measured_crossing_rad < BAND
     assert result.detections == result.iterations
     assert result.true_final_error_rad is not None and result.true_final_error_rad < BAND
     # the unit turned right and down (negative pan and tilt) by about the offsets
     last = result.steps[-1]
     assert last.pan == pytest.approx(math.radians(-19), abs=math.radians(2.5))
     assert last.tilt == pytest.approx(math.radians(-19), abs=math.radians(2.5))
+
+
+def test_regulates_at_the_papers_17_5_hz() -> None:
+    """The paper's rate (configs/pantilt_tof_tracking_paper.yaml: camera 18 Hz, control 17.5 Hz),
+    here on the pybullet unit in lockstep time: < 0.02 rad in < 1 s ("about 15 control steps"),
+    no overshoot beyond the hold band."""
+    paper = yaml.safe_load((ROOT / "configs" / "pantilt_tof_tracking_paper.yaml").read_text())
+    data = yaml.safe_load(RIG_SIM.read_text())
+    data["devices"]["camera"]["params"] = paper["devices"]["camera"]["params"]
+    data["controller"]["params"]["rate_hz"] = paper["controller"]["params"]["rate_hz"]
+    result = run(parse_rig(data, str(RIG_SIM)))
+    assert result.control_rate_hz == pytest.approx(17.5, rel=1e-6)
+    assert result.converged and result.time_to_converge_s is not None and result.time_to_converge_s < 1.0
+    assert result.steps_to_converge is not None and result.steps_to_converge <= 15
+    # "without any overshooting": with the PW70's acceleration limit the true offsets cross zero by
+    # a fraction of a degree, inside the hold band (as at 30.3 Hz)
+    assert result.overshoot_rad < BAND and result.measured_crossing_rad < BAND
+    assert result.true_final_error_rad is not None and result.true_final_error_rad < BAND
 
 
 def test_tracks_a_sphere_moving_at_0_2_m_s() -> None:
@@ -130,10 +150,12 @@ def test_scene_without_sphere_gives_no_detection_and_no_motion() -> None:
     np.testing.assert_allclose(q, [0.0, 0.0], atol=1e-9)
 
 
-def test_half_hidden_sphere_is_found() -> None:
-    """A panel hides the left half of the sphere (0.8 m away: 9.7 px of radius, the ToF's noisy rim
-    leaves about 8 px of the visible half; at 1.2 m only ~5 px remain and the half is lost)."""
-    config = rig_config(RIG_SIM, {"distance": 0.8, "tilt_offset_deg": -5.0})
+@pytest.mark.parametrize("distance", [0.8, 1.2])
+def test_half_hidden_sphere_is_found(distance: float) -> None:
+    """A panel hides the left half of the sphere (0.8 m away: 9.7 px of radius; 1.2 m: 6.4 px, of
+    which the ToF's noisy rim leaves ~5 px). The half arc fixes the centre with the radius that the
+    measured distance gives (the free circle fit on it was off by 1.2-3.2 px at 1.2 m)."""
+    config = rig_config(RIG_SIM, {"distance": distance, "tilt_offset_deg": -5.0})
     with build_rig(config) as rig:
         rig["pan_tilt"].teleport([math.radians(-19.0), math.radians(-5.0)])
         u, v = true_pixel(rig)
@@ -147,12 +169,15 @@ def test_half_hidden_sphere_is_found() -> None:
         rig.resource("sim.world").scene.add_object("panel", Box((0.15, 0.3, 0.005)), panel, "wood")
         detector = SphereDetector()
         frames = [rig["camera"].capture(sequence=i) for i in range(8)]
-    left = frames[0].depth[round(v) - 4:round(v) + 5, round(u) - 6:round(u) - 1]
-    assert np.all(left < 0.5)  # the left half of the sphere is behind the panel (0.4 m)
+    r = round(0.8 * 154.4 * 0.05 / distance)
+    left = frames[0].depth[round(v) - r // 2:round(v) + r // 2 + 1, round(u) - r:round(u) - 1]
+    assert np.all(left < 0.5 * distance + 0.05)  # the left half of the sphere is behind the panel
     found = [detector.detect(f) for f in frames]
-    assert all(d is not None for d in found)
+    assert sum(d is not None for d in found) >= (8 if distance < 1.0 else 6)
     errors = sorted(math.hypot(d.u - u, d.v - v) for d in found if d is not None)
-    assert errors[-3] < 1.5 and errors[-1] < 3.0  # most within 1.5 px (0.01 rad)
+    # within 1.5 px (0.01 rad) but for two of the frames: the ToF's 1 cm periodic distance error
+    # (wiggling, on by default since the sensor model was calibrated) moves the rim's depths
+    assert errors[-3] < 1.5 and errors[-1] < 2.5
     assert all(d.method == "circle" for d in found if d is not None)  # the arc, not the ellipse
 
 
@@ -238,6 +263,19 @@ def test_regulates_through_can_in_wall_time() -> None:
     assert bus["frames_in"] > 50 and bus["bad"] == 0 and bus["module_bad"] == 0
     assert result.converged, (result.reason, result.final_error_rad)
     assert result.true_final_error_rad is not None and result.true_final_error_rad < 1.5 * BAND
+
+
+@pytest.mark.skipif("powercube.pantilt" not in backends, reason="the PowerCube CAN driver is missing")
+def test_the_papers_rate_through_the_powercube_can_driver() -> None:
+    """configs/pantilt_tof_tracking_paper.yaml (17.5 Hz, camera 18 Hz, k = 3, lockstep CAN): the
+    paper's figures: < 0.02 rad in under a second, "about 15 control steps", no overshoot."""
+    config = rig_config(RIG_CAN.with_name("pantilt_tof_tracking_paper.yaml"))
+    result = run(config)
+    assert result.converged and result.control_rate_hz == pytest.approx(17.5, rel=1e-6)
+    assert result.time_to_converge_s is not None and result.time_to_converge_s < 1.0
+    assert result.steps_to_converge is not None and 10 <= result.steps_to_converge <= 18
+    assert result.overshoot_rad == 0.0 and result.measured_crossing_rad == 0.0
+    assert result.true_final_error_rad is not None and result.true_final_error_rad < BAND
 
 
 def test_depthservo_run_writes_result_and_figures(tmp_path: Path) -> None:

@@ -10,5 +10,7 @@ TARGETS: dict[str, str] = {
     "pbvs": "depthservo.tools.bench.pbvs:run",
     "ibvs": "depthservo.tools.bench.ibvs:run",
     "sensor-realism": "depthservo.tools.bench.sensor_realism:run",
+    "navigation": "depthservo.tools.bench.navigation:run",
+    "ibvs-findings": "depthservo.tools.bench.ibvs:findings",
     "two-phase": "depthservo.tools.bench.two_phase:run",
 }
