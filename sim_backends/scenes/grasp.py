@@ -18,7 +18,7 @@ distractors around the objects on the table. ``scene.info["objects"]`` names the
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -39,6 +39,7 @@ from depthservo.sim_backends.scenes.core import (
 from depthservo.sim_backends.scenes.geometry import pose
 
 Layout = Literal["poster", "plain", "one_object", "two_objects", "cluttered"]
+LAYOUTS: tuple[str, ...] = get_args(Layout)
 
 #: Layouts whose background is cluttered, and the number of dominant objects of each layout.
 CLUTTERED: frozenset[str] = frozenset({"one_object", "two_objects", "cluttered"})

@@ -56,6 +56,12 @@ class TwoPhaseParams(DenseServoParams):
     dense_only: bool = Field(
         False, description="phase two alone from the same start, with the dense controller's iteration budget"
     )
+    sweep_layouts: str = Field(
+        "all", description="depthservo sweep: the grasp layouts to sweep (all, or a comma-separated list)"
+    )
+    sweep_dense_beside: bool = Field(
+        True, description="depthservo sweep: the dense law alone on the same starts, beside the two phases"
+    )
     simulated_arm: SimulatedArm | None = Field(
         None, description="serve simulated WAM pucks and pan-tilt modules around a simulated arm (CAN rigs)"
     )
