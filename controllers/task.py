@@ -260,7 +260,9 @@ class ConvergenceMonitor:
         if math.isfinite(out.valid_fraction) and out.valid_fraction < p.min_valid_fraction:
             self.detail = f"usable fraction {out.valid_fraction:.2f} < {p.min_valid_fraction:.2f}"
             return StopReason.DIVERGED
-        if self._above >= p.divergence_steps:
+        # a tracking run (stop_on_convergence off) follows a moving target: its residual rises from
+        # its best by design, so only a vanishing measurement or a lost target ends it early
+        if self._above >= p.divergence_steps and p.stop_on_convergence:
             self.detail = (
                 f"residual {out.residual:.3g} above {p.divergence_ratio:g} x its best {self._best:.3g} "
                 f"for {self._above} steps"

@@ -12,5 +12,6 @@ TARGETS: dict[str, str] = {
     "sensor-realism": "depthservo.tools.bench.sensor_realism:run",
     "navigation": "depthservo.tools.bench.navigation:run",
     "ibvs-findings": "depthservo.tools.bench.ibvs:findings",
+    "loop": "depthservo.tools.bench.loop:run",
     "two-phase": "depthservo.tools.bench.two_phase:run",
 }
