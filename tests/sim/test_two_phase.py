@@ -5,6 +5,10 @@ scene, 160x120 with the Kinect noise model (the figures of the README are at 320
 30-60 cm / 20-45 deg: ``depthservo sweep``). At 160x120 the scene gives a few dozen salient SIFT
 matches, so the tests ask for 6 consistent ones (``law.min_inliers``) and start 10-15 cm /
 30-40 deg away: far enough for the target to be out of view, near enough for the small images.
+
+Honest comparison (issue 12): the dense app's one-level law alone moves away from the goal from
+some starts on this scene, while the coarse-to-fine dense law (three pyramid levels, the tuned
+default and phase two here) gets nearer from the same start; the dense-alone test checks both.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import numpy as np
 import pytest
 import yaml
 
+from depthservo.controllers.dense_depth_pyramid import CoarseToFine
+from depthservo.controllers.specs import tuned_dense_params
 from depthservo.hal.config import RigConfig, parse_rig
 from depthservo.tools.experiments.base import RunContext
 from depthservo.tools.experiments.two_phase.metrics import TwoPhaseResult, phase_of
@@ -32,7 +38,7 @@ SMALL = {"translation_m": [0.10, 0.15], "rotation_deg": [30.0, 40.0]}
 
 def rig_config(
     seed: int, law: dict[str, Any] | None = None, search: dict[str, Any] | None = None,
-    options: dict[str, Any] | None = None, **experiment: Any,
+    options: dict[str, Any] | None = None, max_iterations: int | None = None, **experiment: Any,
 ) -> RigConfig:
     data = yaml.safe_load(CONFIG.read_text())
     data["simulation"]["seed"] = seed
@@ -42,6 +48,8 @@ def rig_config(
     params = data["controller"]["params"]
     params["law"].update(min_inliers=6, **(law or {}))
     params["search"].update(search or {})
+    if max_iterations is not None:
+        params["policy"] = {**(params.get("policy") or {}), "max_iterations": max_iterations}
     return parse_rig(data, str(CONFIG))
 
 
@@ -118,6 +126,21 @@ def test_phases_of_records() -> None:
     assert phase_of(rec("ok", 0.0)) == "targeted"
     assert phase_of(rec("ok", 1.0)) == "dense"
     assert phase_of(rec("ok", 0.0), dense_only=True) == "dense"
+
+
+def test_dense_alone_from_the_same_start() -> None:
+    """Issue 12's honest comparison, from an in-view 20-30 cm / 20-30 deg start (seed 2, 206 mm,
+    21.9 deg): in 40 iterations the one-level dense law moves away (to ~0.31 m), the coarse-to-fine
+    one (the default, phase two here) gets nearer (~0.08 m)."""
+    start = {"out_of_view_every": 0, "translation_m": (0.2, 0.3), "rotation_deg": (20.0, 30.0)}
+    one_level = tuned_dense_params().model_copy(update={"coarse_to_fine": CoarseToFine()})
+    law = {"dense": one_level.model_dump(mode="json")}
+    summary = run(rig_config(2, max_iterations=40, dense_only=True, law=law, **start), None)
+    assert not summary.converged and not summary.success
+    assert summary.phase_switch_iteration is None and summary.iterations == 40
+    assert summary.final_translation_error_m > summary.initial_translation_error_m + 0.05, summary
+    pyramid = run(rig_config(2, max_iterations=40, dense_only=True, **start), None)  # the default dense law
+    assert pyramid.final_translation_error_m < 0.5 * pyramid.initial_translation_error_m, pyramid
 
 
 def test_run_command_writes_result_and_exit_code(tmp_path: Path) -> None:

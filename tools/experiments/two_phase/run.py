@@ -58,7 +58,7 @@ class TwoPhaseExperiment:
     Params: ClassVar[type[TwoPhaseParams]] = TwoPhaseParams
 
     def __init__(self, params: TwoPhaseParams | None = None) -> None:
-        self.params = params or TwoPhaseParams()
+        self.params = params or TwoPhaseParams.model_validate({})
         #: the set-up of the last run (target view, start), kept for callers that compare runs
         self.setup: TwoPhaseSetup | None = None
         self._phase1 = "image"
@@ -92,10 +92,11 @@ class TwoPhaseExperiment:
                 task = spec.build(cparams, devices)
                 task.law = self.adapt_law(task.law)
                 if self.params.dense_only:  # the dense law alone gets the dense controller's budget
-                    own = dense_policy()
-                    task.policy = task.policy.model_copy(
-                        update={"max_iterations": own.max_iterations, "time_budget_s": own.time_budget_s}
-                    )
+                    own = dense_policy()  # (or the rig's, when it asks for fewer iterations)
+                    task.policy = task.policy.model_copy(update={
+                        "max_iterations": min(own.max_iterations, task.policy.max_iterations),
+                        "time_budget_s": own.time_budget_s,
+                    })
                 arm, camera = cast(Arm, devices["arm"]), cast(DepthCamera, devices["camera"])
                 self.setup = setup = TwoPhaseSetup(rig, body or arm, camera, self.params)
                 reference = setup.take_reference()
