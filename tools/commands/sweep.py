@@ -4,8 +4,11 @@ Runs the rig's experiment from N seeded starts (seeds S .. S + N - 1) in paralle
 writes sweep.json (success rate, false convergences, final-error percentiles, one row per start)
 and basin.png (success against the initial errors, the start range drawn) into ``--out``. The
 rig options are those of ``depthservo run CONFIG`` (``--law paper``, ``--start-range easy``,
-``--occlusion``, ``--resolution`` ...). Exit status 1 when a run reported convergence that ground
-truth refutes (a false convergence), else 0. The machinery is
+``--occlusion``, ``--resolution`` ...). An experiment with a sweep plan runs each of its variants
+from the same starts (seed 001: the grasp layouts x two-phase / dense alone, ``--sweep-layouts``,
+``--sweep-switch-thresholds 0.01,0.03,0.1`` for the threshold study) and writes its own report
+and figures. Exit status 1 when a run reported convergence that ground truth refutes (a false
+convergence), else 0. The machinery is
 :mod:`depthservo.tools.experiments.sweep`.
 """
 
@@ -53,16 +56,50 @@ def run(args: argparse.Namespace) -> int:
     check_output_folder(out)
     sweep.check_sweepable(config, args.config)
     seed = rig_args.seed
+    experiment, _ = experiment_for(config, args.config)
+    start_box = getattr(experiment, "start_box", None)
+    box = start_box() if callable(start_box) else None
+    plan = sweep.sweep_plan(experiment, config, args.config)
+    if plan is not None:
+        return _run_plan(experiment, plan, args.config, rig_args, seed, out, box, config.name)
     with _progress(rig_args.starts, rig_args.quiet) as on_row:
         rows = sweep.run_sweep(config, args.config, rig_args.starts, seed, rig_args.workers, on_row)
     summary = sweep.sweep_summary(rows)
     sweep.write_sweep(out, summary)
-    experiment, _ = experiment_for(config, args.config)
-    start_box = getattr(experiment, "start_box", None)
-    box = start_box() if callable(start_box) else None
     sweep.plot_basin(out, rows, box, f"{config.name}: {len(rows)} starts")
     _print(summary, sweep.reason_counts(rows), out)
     return 1 if summary["false_converged"] else 0
+
+
+def _run_plan(
+    experiment: Any, plan: dict[str, Any], source: str, rig_args: argparse.Namespace, seed: int | None,
+    out: Path, box: Any, name: str,
+) -> int:
+    """An experiment's sweep plan: its variants from the same starts, its report and figures."""
+    from depthservo.tools.experiments import sweep
+
+    with _progress(rig_args.starts * len(plan), rig_args.quiet) as on_row:
+        by_variant = sweep.run_plan(plan, source, rig_args.starts, seed, rig_args.workers, on_row)
+    summary = experiment.sweep_report(by_variant)
+    sweep.write_sweep(out, summary)
+    title = f"{name}: {rig_args.starts} starts x {len(plan)} variants"
+    figures = experiment.plot_sweep(out, summary, by_variant, box, title)
+    all_rows = [r for rows in by_variant.values() for r in rows]
+    totals_of = summary.get("totals_of") or list(by_variant)
+    totals = [r for name in totals_of for r in by_variant[name]]
+    print(f"totals over {', '.join(totals_of)}:")
+    _print(summary, sweep.reason_counts(totals), out, [p.name for p in figures])
+    for variant, figures_of in summary.get("variants", {}).items():
+        print(
+            f"  {variant}: success {_fmt(figures_of.get('success_rate'))}, false converged "
+            f"{figures_of.get('false_converged')}, median final "
+            f"{_fmt(figures_of.get('median_final_translation_mm'), ' mm')} / "
+            f"{_fmt(figures_of.get('median_final_rotation_deg'), ' deg')}, median iterations "
+            f"{_fmt(figures_of.get('median_iterations'))}; ends: "
+            + ", ".join(f"{k} {v}" for k, v in sweep.reason_counts(by_variant[variant]).items())
+        )
+    false_converged = sum(bool(r.get("false_converged")) for r in all_rows)
+    return 1 if false_converged else 0
 
 
 def _refuse_per_run_observers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -104,7 +141,10 @@ def _fmt(value: object, unit: str = "") -> str:
     return "n/a" if value is None else f"{value:.3g}{unit}" if isinstance(value, float) else f"{value}{unit}"
 
 
-def _print(summary: dict[str, object], reasons: dict[str, int], out: Path) -> None:
+def _print(
+    summary: dict[str, object], reasons: dict[str, int], out: Path,
+    figures: list[str] | None = None,
+) -> None:
     print(
         f"{summary['runs']} runs: success rate {_fmt(summary['success_rate'])}, "
         f"false converged {summary['false_converged']}; ends: "
@@ -117,4 +157,4 @@ def _print(summary: dict[str, object], reasons: dict[str, int], out: Path) -> No
         f"p95 {_fmt(summary['p95_final_rotation_deg'], ' deg')}; "
         f"median iterations {_fmt(summary['median_iterations'])}"
     )
-    print(f"outputs in {out}/ (sweep.json, basin.png)")
+    print(f"outputs in {out}/ (sweep.json, {', '.join(figures or ['basin.png'])})")

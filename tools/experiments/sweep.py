@@ -10,7 +10,12 @@ Generic over experiments (:mod:`depthservo.tools.experiments.catalog`) that
   (the basin figure's second panel).
 
 An experiment may also offer ``start_box() -> ((t_min, t_max) m, (r_min, r_max) deg, label)``: the
-start range drawn on the basin figure (seed 000 draws the paper's range).
+start range drawn on the basin figure (seed 000 draws the paper's range). An experiment that
+compares variants of its rig (scenes, modes, a parameter study) offers a plan: ``sweep_plan(config,
+source) -> {name: RigConfig}`` (each variant swept from the same seeds, :func:`run_plan`),
+``sweep_report({name: rows}) -> sweep.json`` (it should hold :data:`SUMMARY_FIELDS` of its
+headline rows, and may name their variants in ``totals_of``) and ``plot_sweep(out, report, {name: rows}, box, title) -> [paths]`` (seed 001:
+layouts x two-phase / dense alone, and the switch-threshold study).
 
 Each start runs in a child process (``spawn``: a fresh pybullet client, nothing inherited), up to
 the number of cores at a time, without writing per-run outputs; a run that raises a
@@ -172,6 +177,25 @@ def run_sweep(
         seed = int(getattr(params, "seed", 0))
     job = partial(run_start, config.model_dump(mode="json"), source)
     return run_parallel(job, range(seed, seed + starts), workers, on_row)
+
+
+def sweep_plan(experiment: Any, config: RigConfig, source: str = "<rig>") -> dict[str, RigConfig] | None:
+    """The experiment's variants of the rig (its ``sweep_plan``), or None: the rig alone."""
+    plan = getattr(experiment, "sweep_plan", None)
+    return dict(plan(config, source)) if callable(plan) else None
+
+
+def run_plan(
+    plan: Mapping[str, RigConfig],
+    source: str,
+    starts: int,
+    seed: int | None = None,
+    workers: int | None = None,
+    on_row: Callable[[Row], None] | None = None,
+) -> dict[str, list[Row]]:
+    """Every variant of a plan from the same ``starts`` seeded starts (:func:`run_sweep`, variant
+    after variant); rows by variant, each variant's by seed."""
+    return {name: run_sweep(config, source, starts, seed, workers, on_row) for name, config in plan.items()}
 
 
 def _finite(rows: Sequence[Row], key: str, scale: float = 1.0) -> np.ndarray:

@@ -30,6 +30,7 @@ def phase_of(record: StepRecord, dense_only: bool = False) -> str:
 class TwoPhaseResult(DenseServoResult):
     mode: str = "two_phase"
     phase1: str = "image"
+    switch_threshold: float | None = None
     layout: str = ""
     target_in_view_at_start: bool = True
     phase_switch_iteration: int | None = None

@@ -57,7 +57,14 @@ class TwoPhaseParams(DenseServoParams):
         False, description="phase two alone from the same start, with the dense controller's iteration budget"
     )
     sweep_layouts: str = Field(
-        "all", description="depthservo sweep: the grasp layouts to sweep (all, or a comma-separated list)"
+        "all",
+        description="depthservo sweep: the grasp layouts to sweep (all, rig: the rig's own, or a "
+        "comma-separated list of poster, plain, one_object, two_objects, cluttered)",
+    )
+    sweep_switch_thresholds: str = Field(
+        "",
+        description="depthservo sweep: the thesis's threshold study (sec. 5.1): a comma-separated list of "
+        "law.switch_threshold values (px / f), one two-phase variant each (empty: the rig's threshold)",
     )
     sweep_dense_beside: bool = Field(
         True, description="depthservo sweep: the dense law alone on the same starts, beside the two phases"

@@ -5,9 +5,10 @@ CAN protocol (``wam.pantilt_composite`` against simulated pucks and PowerCube mo
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any, ClassVar, cast
 
 from depthservo.controllers.controller import controller_params, controller_spec, role_devices
@@ -16,16 +17,19 @@ from depthservo.controllers.loop import RunResult
 from depthservo.controllers.search import SearchLaw
 from depthservo.controllers.specs import dense_policy
 from depthservo.controllers.two_phase import FrameLaw, TwoPhaseLaw
+from depthservo.hal.config import RigConfig
 from depthservo.hal.errors import ConfigError
 from depthservo.hal.interfaces import Arm, DepthCamera
 from depthservo.hal.rig import Rig, build_rig
 from depthservo.tools.experiments.base import RunContext
 from depthservo.tools.experiments.dense_servo import report as dense_report
 from depthservo.tools.experiments.dense_servo.metrics import summarise
-from depthservo.tools.experiments.two_phase import report
+from depthservo.tools.experiments.two_phase import report, sweep
 from depthservo.tools.experiments.two_phase.metrics import TwoPhaseResult, phase_fields
 from depthservo.tools.experiments.two_phase.params import SimulatedArm, TwoPhaseParams
 from depthservo.tools.experiments.two_phase.setup import TwoPhaseSetup
+
+Row = dict[str, Any]
 
 
 def two_phase_law(law: Any) -> TwoPhaseLaw | None:
@@ -62,12 +66,32 @@ class TwoPhaseExperiment:
         #: the set-up of the last run (target view, start), kept for callers that compare runs
         self.setup: TwoPhaseSetup | None = None
         self._phase1 = "image"
+        self._switch_threshold: float | None = None
+
+    def start_box(self) -> tuple[tuple[float, float], tuple[float, float], str]:
+        """The start range of a sweep's basin figure: |t| (m) and the rotation angle (deg)."""
+        p = self.params
+        (t0, t1), (r0, r1) = p.translation_m, p.rotation_deg
+        label = f"start range: {t0 * 100:g}-{t1 * 100:g} cm, {r0:g}-{r1:g} deg"
+        return p.translation_m, p.rotation_deg, label
+
+    def sweep_plan(self, config: RigConfig, source: str) -> dict[str, RigConfig]:
+        """``depthservo sweep``: the layouts x two-phase (per switch threshold) / dense alone."""
+        return sweep.sweep_variants(config, source)
+
+    def sweep_report(self, variants: Mapping[str, Sequence[Row]]) -> dict[str, Any]:
+        return sweep.sweep_report(variants)
+
+    def plot_sweep(self, out: Path, report: Mapping[str, Any], variants: Mapping[str, Sequence[Row]],
+                   box: Any, title: str) -> list[Path]:
+        return sweep.plot_sweep(out, report, variants, box, title)
 
     def adapt_law(self, law: Any) -> Any:
         """The law the run uses: the controller's, or its phase two alone (``dense_only``)."""
         tp = two_phase_law(law)
         if tp is not None:
             self._phase1 = tp.params.phase1
+            self._switch_threshold = tp.params.switch_threshold
         if self.params.dense_only and tp is not None:
             return FrameLaw(DenseDepthLaw(tp.params.dense))
         return law
@@ -118,6 +142,7 @@ class TwoPhaseExperiment:
             **asdict(base),
             **phase_fields(result, self.params.dense_only),  # type: ignore[arg-type]
             phase1=self._phase1,
+            switch_threshold=self._switch_threshold,
             layout=str(setup.scene.info.get("layout", setup.scene.name)) if setup else "",
             target_in_view_at_start=setup.start_in_view if setup else True,
             protocol_path=self.params.simulated_arm is not None,
