@@ -98,6 +98,9 @@ def _run_plan(
             f"{_fmt(figures_of.get('median_iterations'))}; ends: "
             + ", ".join(f"{k} {v}" for k, v in sweep.reason_counts(by_variant[variant]).items())
         )
+        extra = {k: v for k, v in figures_of.items() if k not in sweep.SUMMARY_FIELDS and k != "rows"}
+        if extra:
+            print("    " + ", ".join(f"{k} {_fmt(v)}" for k, v in extra.items()))
     false_converged = sum(bool(r.get("false_converged")) for r in all_rows)
     return 1 if false_converged else 0
 

@@ -14,8 +14,9 @@ start range drawn on the basin figure (seed 000 draws the paper's range). An exp
 compares variants of its rig (scenes, modes, a parameter study) offers a plan: ``sweep_plan(config,
 source) -> {name: RigConfig}`` (each variant swept from the same seeds, :func:`run_plan`),
 ``sweep_report({name: rows}) -> sweep.json`` (it should hold :data:`SUMMARY_FIELDS` of its
-headline rows, and may name their variants in ``totals_of``) and ``plot_sweep(out, report, {name: rows}, box, title) -> [paths]`` (seed 001:
-layouts x two-phase / dense alone, and the switch-threshold study).
+headline rows, and may name their variants in ``totals_of``) and ``plot_sweep(out, report,
+{name: rows}, box, title) -> [paths]`` (seed 001: layouts x two-phase / dense alone, and the
+switch-threshold study).
 
 Each start runs in a child process (``spawn``: a fresh pybullet client, nothing inherited), up to
 the number of cores at a time, without writing per-run outputs; a run that raises a
