@@ -111,6 +111,11 @@ def phase_figures(rows: Sequence[Row]) -> dict[str, Any]:
         "median_targeted_iterations": _median(rows, "targeted_iterations"),
         "median_dense_iterations": _median(rows, "dense_iterations"),
         "median_phase_switch_iteration": _median(rows, "phase_switch_iteration"),
+        "median_switch_translation_mm": _median(
+            [{"v": 1000.0 * r["switch_translation_error_m"]} for r in rows
+             if r.get("switch_translation_error_m") is not None], "v",
+        ),
+        "median_switch_rotation_deg": _median(rows, "switch_rotation_error_deg"),
     }
 
 
