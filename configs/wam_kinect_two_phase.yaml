@@ -6,7 +6,8 @@
 #     pan-tilt and the WAM's base joint within the bounds below, until matches appear;
 #   phase two: dense depth-map servoing, once the median match displacement is below
 #     law.switch_threshold (px / f), back to phase one above law.back_threshold.
-#   5.1's threshold study: depthservo sweep ... --set controller.params.law.switch_threshold=...
+#   depthservo sweep configs/wam_kinect_two_phase.yaml --starts 16   # layouts x two-phase / dense alone
+#   5.1's threshold study: depthservo sweep ... --sweep-layouts rig --sweep-switch-thresholds 0.01,0.03,0.1
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 3             # a start in view
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 0             # target out of view: search
 #   depthservo run configs/wam_kinect_two_phase.yaml --seed 3 --dense-only
