@@ -60,7 +60,8 @@ def test_tiny_sweep_through_the_command(tmp_path: Path) -> None:
     names = ["poster/two_phase@0.02", "poster/two_phase@0.05", "poster/dense_only"]
     assert list(report["variants"]) == names and report["totals_of"] == names[:2]
     for key in (*SUMMARY_FIELDS, "out_of_view_fraction", "success_rate_out_of_view", "max_search_time_s",
-                "median_targeted_iterations", "median_dense_iterations", "median_phase_switch_iteration"):
+                "median_targeted_iterations", "median_dense_iterations", "median_phase_switch_iteration",
+                "median_switch_translation_mm", "median_switch_rotation_deg"):
         assert key in report, key
         assert all(key in v for v in report["variants"].values()), key
     assert report["runs"] == 4 and report["out_of_view_fraction"] == 0.5

@@ -91,8 +91,8 @@ def sweep_variants(config: RigConfig, source: str = "<rig>") -> dict[str, RigCon
     return out
 
 
-def _median(rows: Sequence[Row], key: str) -> float | None:
-    values = [float(r[key]) for r in rows if r.get(key) is not None]
+def _median(rows: Sequence[Row], key: str, scale: float = 1.0) -> float | None:
+    values = [float(r[key]) * scale for r in rows if r.get(key) is not None]
     return float(np.median(values)) if values else None
 
 
@@ -111,10 +111,7 @@ def phase_figures(rows: Sequence[Row]) -> dict[str, Any]:
         "median_targeted_iterations": _median(rows, "targeted_iterations"),
         "median_dense_iterations": _median(rows, "dense_iterations"),
         "median_phase_switch_iteration": _median(rows, "phase_switch_iteration"),
-        "median_switch_translation_mm": _median(
-            [{"v": 1000.0 * r["switch_translation_error_m"]} for r in rows
-             if r.get("switch_translation_error_m") is not None], "v",
-        ),
+        "median_switch_translation_mm": _median(rows, "switch_translation_error_m", 1000.0),
         "median_switch_rotation_deg": _median(rows, "switch_rotation_error_deg"),
     }
 
