@@ -4,8 +4,9 @@ Each spec turns a rig's devices into a :class:`~depthservo.controllers.controlle
 
 * ``dense_depth``: dense depth-map servoing (Teulière & Marchand, "Direct 3D servoing using dense
   depth maps", IROS 2012), camera on an arm;
-* ``two_phase``: feature matching then dense servoing (Hojaij, "Direct visual servoing for grasping
-  using depth maps", MASc thesis, University of Waterloo 2013), camera on an arm;
+* ``two_phase``: salient features (search mode when there are none), then dense servoing
+  (Hojaij, "Direct visual servoing for grasping using depth maps", MASc thesis, University of
+  Waterloo 2013), camera on an arm;
 * ``pbvs_tracking``: sphere tracking with a time-of-flight camera on a pan-tilt ("Using a 3D
   time-of-flight range camera for visual tracking", PBVS, equations 4-8);
 * ``ibvs_points``: IBVS on four marks with the depth measured per feature ("Guidance of robot arms
@@ -25,6 +26,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from depthservo.controllers.arm_search import BoundedScanPattern, WorkspaceSearchParams
 from depthservo.controllers.controller import RetargetRequest, ServoTask
 from depthservo.controllers.dense_depth import DenseDepthLaw, DenseDepthParams
 from depthservo.controllers.dense_depth_pyramid import CoarseToFine
@@ -240,25 +242,59 @@ def tuned_two_phase_params() -> TwoPhaseParams:
     return TwoPhaseParams(dense=tuned_dense_params())
 
 
+def wam_search() -> WorkspaceSearchParams:
+    """Search mode of the WAM + wrist pan-tilt (joints 0-3 the WAM, 4 pan, 5 tilt; thesis sec.
+    3.1.5): the pan sweeps +-1.0 rad around where the target was lost, for three tilt levels
+    (0, -+0.75 rad: one vertical field of view of the Kinect apart) at each of three levels of the
+    WAM's base joint (0, -+0.35 rad), at 1 rad/s, within the bounds (the whole raster takes about
+    30 s); 40 s of it at most. Rigs state their own (controller.params.search)."""
+    return WorkspaceSearchParams(
+        start_after_s=0.3,
+        budget_s=40.0,
+        pattern=BoundedScanPattern(
+            joints=(4, 0, 5),
+            span_rad=(1.0, 0.35, 0.75),
+            levels=3,
+            rate_rad_s=1.0,
+            bounds_rad=((-2.5, 2.5), (-1.5, 1.5), (-1.9, 1.9)),
+        ),
+    )
+
+
+def two_phase_policy() -> StopPolicy:
+    """The dense stop rule (:func:`dense_policy`: phase one reports no residual, so only phase two
+    can converge), with room for a search (up to the search budget) and phase one."""
+    return dense_policy().model_copy(update={"max_iterations": 2400, "time_budget_s": 90.0})
+
+
 class TwoPhaseController:
-    """``two_phase``: feature PBVS far from the goal, dense depth servoing near it."""
+    """``two_phase``: salient features far from the goal (searching when there are none), dense
+    depth servoing near it. The measurement carries the arm's joints for the search raster."""
 
     roles: ClassVar[dict[str, str]] = {"camera": "depth_camera", "arm": "arm"}
     registered_depth_roles: ClassVar[tuple[str, ...]] = ("camera",)  # features: depth at colour pixels
 
     class Params(BaseModel):
+        """Partial mappings refine the defaults (:func:`refine_defaults`): ``law.dense`` starts from
+        the tuned dense settings (a rig that sets only ``law.switch_threshold`` keeps the tuned
+        phase two), ``policy: {max_iterations: N}`` keeps the rest of :func:`two_phase_policy`."""
+
         model_config = ConfigDict(extra="forbid")
         law: TwoPhaseParams = Field(default_factory=tuned_two_phase_params)
-        policy: StopPolicy = Field(
-            default_factory=lambda: dense_policy().model_copy(update={"max_iterations": 900})
-        )
+        search: WorkspaceSearchParams = Field(default_factory=wam_search, description="search mode")
+        policy: StopPolicy = Field(default_factory=two_phase_policy)
         period_s: float | None = Field(None, gt=0.0, description="control period (default: the camera's)")
+
+        @model_validator(mode="before")
+        @classmethod
+        def _refine(cls, data: Any) -> Any:
+            return refine_defaults(cls, data)
 
     def build(self, params: Params, devices: Mapping[str, Device]) -> ServoTask:
         camera, arm = _as(devices["camera"], DepthCamera), _as(devices["arm"], Arm)
         return ServoTask(
-            TwoPhaseLaw(params.law), CameraSensor(camera), ArmTwistActuator(arm), params.policy,
-            params.period_s,
+            SearchLaw(TwoPhaseLaw(params.law), params.search), CameraJointsSensor(camera, arm),
+            ArmTwistActuator(arm), params.policy, params.period_s,
         )
 
     def decode_reference(self, request: RetargetRequest, task: ServoTask) -> Any:

@@ -15,4 +15,5 @@ TARGETS: dict[str, str] = {
     "ibvs-findings": "depthservo.tools.bench.ibvs:findings",
     "loop": "depthservo.tools.bench.loop:run",
     "soak": "depthservo.tools.bench.soak:run",
+    "two-phase": "depthservo.tools.bench.two_phase:run",
 }
