@@ -37,8 +37,11 @@ column rank, (D L_Z)^+ D e = (L_Z^T D^2 L_Z)^-1 L_Z^T D^2 e, so the 6 x 6 normal
 H = L_Z^T D^2 L_Z and g = L_Z^T D^2 e are accumulated directly (21 + 6 dot products over the
 image) instead of a pseudo-inverse of the N x 6 matrix; rank deficiency is detected on H.
 Levenberg-Marquardt damping (as in photometric visual servoing) replaces H by H + mu diag(H).
-Images are processed in float32 with OpenCV filters; the 6 x 6 system is solved in float64.
-:mod:`depthservo.controllers.dense_depth_reference` is the straightforward pinv version of the same law.
+The passes over the images are compiled (:mod:`depthservo.controllers.dense_kernels`: validity
+and smoothing, gradient fused with the error, exact median and MAD by radix selection, weights
+fused with the normal equations); images are float32, the 6 x 6 system is accumulated and solved
+in float64. :mod:`depthservo.controllers.dense_depth_reference` is the straightforward pinv
+version of the same law.
 
 Beyond the paper (all optional, see :class:`DenseDepthParams`): the interaction matrix may be
 taken at the desired map (computed once per reference) or at the mean of both maps; an adaptive
@@ -61,17 +64,17 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.linalg import lapack
 
+from depthservo.controllers import dense_kernels as kernels
 from depthservo.controllers.base import LawOutput, StepStatus
 from depthservo.controllers.dense_depth_pyramid import CoarseToFine, CoarseToFineLaw
-from depthservo.controllers.robust import MAD_TO_SIGMA, TUKEY_C, masked_median, tukey_weights
+from depthservo.controllers.dense_kernels import DOWNWEIGHT_LEVEL  # noqa: F401 (re-exported)
+from depthservo.controllers.robust import MAD_TO_SIGMA, TUKEY_C, tukey_weights
 from depthservo.controllers.task import Gain, InteractionMode
-from depthservo.hal.errors import DepthServoError
 from depthservo.hal.types import CameraIntrinsics, DepthFrame, Frame, Twist
 
 __all__ = [
@@ -89,21 +92,6 @@ log = logging.getLogger(__name__)
 F32 = np.float32
 F32Array = NDArray[np.float32]
 
-#: Binomial approximation of a 3 x 3 Gaussian (separable 1-2-1 / 4).
-_GAUSS = np.array([0.25, 0.5, 0.25], dtype=F32)
-#: Cross-direction weights of the 3 x 3 derivative stencil (Sobel's 1-2-1).
-_CROSS_COL = np.array([[1.0], [2.0], [1.0]], dtype=F32)
-_CROSS_ROW = _CROSS_COL.reshape(1, 3).copy()
-#: Pixels outside the image count as invalid (zero in numerator and denominator).
-_BORDER = cv2.BORDER_CONSTANT
-#: Added to normalised-convolution denominators: 0/EPS = 0 where there is no support, and it
-#: vanishes in float32 next to any real denominator (>= 1/16).
-_EPS = F32(1e-20)
-#: Largest chunk of pixels of the weighting / normal-equation pass: big enough that the Python
-#: overhead per chunk stays small, small enough to keep the chunk's rows in cache (measured).
-_CHUNK = 80000
-#: A weight below this counts as "down-weighted" in the step status.
-DOWNWEIGHT_LEVEL = 0.5
 
 
 class DenseDepthParams(BaseModel):
@@ -157,6 +145,11 @@ class DenseDepthParams(BaseModel):
         description="image pyramid: coarse levels command while they see a large motion "
         "(controllers.dense_depth_pyramid); 1 level = the full resolution only",
     )
+    threads: int = Field(
+        1, ge=1, le=256,
+        description="CPU threads of the compiled passes over the image (clamped to numba's pool); "
+        "1 on a machine shared with other work: a parallel pass waits for its slowest thread",
+    )
     reject_non_finite: bool = Field(
         True,
         description="NaN/inf anywhere in a depth map gives status non_finite_input (the DepthFrame "
@@ -176,20 +169,15 @@ class DenseDepthParams(BaseModel):
 
 
 class _Workspace:
-    """Named float32/bool images of one shape, allocated once and reused every step.
-
-    Reusing buffers keeps them hot in the cache and avoids the page faults of fresh large
-    allocations, which cost as much as the arithmetic at these image sizes. Scratch images
-    "t0" ... "t6" are shared by successive stages (smoothing, gradient, slope test, statistics,
-    rows) to keep the working set small: a stage may overwrite any scratch image that a later
-    stage does not read.
-    """
+    """Named float32 images (and flat uint32 buffers) of one shape, allocated once and reused
+    every step: reused buffers stay in the cache and avoid the page faults of fresh large
+    allocations, which cost as much as a pass at these image sizes."""
 
     def __init__(self, shape: tuple[int, int]) -> None:
         self.shape = shape
         self._f: dict[str, F32Array] = {}
-        self._b: dict[str, NDArray[np.bool_]] = {}
-        self._r: dict[str, F32Array] = {}
+        self._u: dict[str, NDArray[np.uint32]] = {}
+        self._lanes: NDArray[np.int32] | None = None
 
     def f(self, name: str) -> F32Array:
         a = self._f.get(name)
@@ -197,18 +185,17 @@ class _Workspace:
             a = self._f[name] = np.empty(self.shape, dtype=F32)
         return a
 
-    def b(self, name: str) -> NDArray[np.bool_]:
-        a = self._b.get(name)
-        if a is None:
-            a = self._b[name] = np.empty(self.shape, dtype=np.bool_)
+    def lanes(self, blocks: int) -> NDArray[np.int32]:
+        """Counts of the first radix level of the median: (blocks, 4, 4096) int32."""
+        a = self._lanes
+        if a is None or a.shape[0] != blocks:
+            a = self._lanes = np.zeros((blocks, 4, 4096), dtype=np.int32)
         return a
 
-    def rows(self, name: str, n: int | None = None, count: int = 6) -> F32Array:
-        """A (count, n) float32 buffer, n = the number of pixels by default."""
-        n = self.shape[0] * self.shape[1] if n is None else n
-        a = self._r.get(name)
-        if a is None or a.shape != (count, n):
-            a = self._r[name] = np.empty((count, n), dtype=F32)
+    def u(self, name: str) -> NDArray[np.uint32]:
+        a = self._u.get(name)
+        if a is None:
+            a = self._u[name] = np.empty(self.shape[0] * self.shape[1], dtype=np.uint32)
         return a
 
 
@@ -226,78 +213,23 @@ def valid_mask(
         return np.isfinite(d) & (d > 0) & (d >= min_depth) & (d <= max_depth)
 
 
-def _smooth_into(dst: F32Array, dm: F32Array, mask_f: F32Array, ws: _Workspace) -> F32Array:
-    """Normalised 3x3 Gaussian filter(Z M) / filter(M) into ``dst``; never 0 (1 without support).
-
-    ``dm`` is the depth with invalid pixels zeroed. The same tiny EPS added to numerator and
-    denominator (OpenCV's ``delta``) gives EPS/EPS = 1 where no neighbour is valid and leaves any
-    supported value unchanged in float32, so 1/Z stays finite everywhere.
-    """
-    num = cv2.sepFilter2D(dm, -1, _GAUSS, _GAUSS, dst=ws.f("t0"), delta=_EPS, borderType=_BORDER)
-    den = cv2.sepFilter2D(mask_f, -1, _GAUSS, _GAUSS, dst=ws.f("t1"), delta=_EPS, borderType=_BORDER)
-    return cv2.divide(num, den, dst=dst)
+def _masked_depth(depth: NDArray[np.floating], mask: NDArray[np.bool_]) -> F32Array:
+    """The depth zeroed outside ``mask`` (whose pixels hold depths > 0), C-contiguous float32."""
+    return np.ascontiguousarray(np.where(np.asarray(mask, dtype=bool), depth, 0.0), dtype=F32)
 
 
 def masked_smooth(depth: NDArray[np.floating], mask: NDArray[np.bool_]) -> F32Array:
     """3x3 Gaussian smoothing over valid neighbours only (normalised convolution, section III-A).
 
     Returns float32: the smoothed value at pixels of ``mask`` (each has at least itself as
-    support), 0 elsewhere. Pixels outside the image count as invalid.
+    support), 0 elsewhere. Pixels outside the image count as invalid; pixels of ``mask`` must
+    hold depths > 0 (as :func:`valid_mask` gives).
     """
-    m = np.ascontiguousarray(mask, dtype=F32)
-    d = np.ascontiguousarray(np.where(np.asarray(mask, dtype=bool), depth, 0.0), dtype=F32)
-    ws = _Workspace(d.shape)
-    out = _smooth_into(np.empty_like(d), d, m, ws)
-    out *= m
+    d = _masked_depth(depth, mask)
+    out = np.empty_like(d)
+    kernels.smooth(d, 1, out)
+    out[d <= 0.0] = 0.0
     return out
-
-
-def _pair_gradient_into(
-    zx: F32Array,
-    support: NDArray[np.bool_],
-    z: F32Array,
-    mask_f: F32Array,
-    scale: float,
-    axis: int,
-    ws: _Workspace,
-) -> None:
-    """One direction of the masked 3x3 derivative (module doc), written into ``zx``/``support``.
-
-    axis=1: the pairs (u-1, u+1) of the three rows, i.e. d/du; axis=0: pairs (v-1, v+1) of the
-    three columns, d/dv. Shifted products are taken on the flattened contiguous images (shift 1
-    or one row); pairs that would wrap around a row end are cleared afterwards. ``z`` must be
-    finite everywhere; its values at invalid pixels are ignored.
-    """
-    w = z.shape[1]
-    k = 1 if axis == 1 else w
-    pair, diff = ws.f("t0"), ws.f("t1")
-    pf, df, zf, mf = pair.ravel(), diff.ravel(), z.ravel(), mask_f.ravel()
-    np.multiply(mf[: -2 * k], mf[2 * k :], out=pf[k:-k])
-    np.subtract(zf[2 * k :], zf[: -2 * k], out=df[k:-k])
-    if axis == 1:
-        pair[:, 0] = pair[:, -1] = 0.0
-        diff[:, 0] = diff[:, -1] = 0.0
-        kernel = _CROSS_COL  # 1-2-1 across the rows
-    else:
-        pair[0] = pair[-1] = 0.0
-        diff[0] = diff[-1] = 0.0
-        kernel = _CROSS_ROW
-    np.multiply(diff, pair, out=diff)
-    num = cv2.filter2D(diff, -1, kernel, dst=ws.f("t2"), borderType=_BORDER)
-    den = cv2.filter2D(pair, -1, kernel, dst=ws.f("t3"), delta=_EPS, borderType=_BORDER)
-    np.greater(den, F32(0.5), out=support)
-    cv2.divide(num, den, dst=zx, scale=0.5 * scale)
-
-
-def _slope_ok_into(
-    out: NDArray[np.bool_], z: F32Array, zx: F32Array, zy: F32Array, max_slope: float, ws: _Workspace
-) -> None:
-    """|grad Z|^2 <= (max_slope Z)^2: not a depth discontinuity nor a grazing surface."""
-    g2, t = ws.f("t0"), ws.f("t1")
-    np.multiply(zx, zx, out=g2)
-    cv2.accumulateSquare(zy, g2)  # g2 += zy^2 in one pass
-    cv2.multiply(z, z, dst=t, scale=max_slope * max_slope)
-    np.less_equal(g2, t, out=out)
 
 
 def masked_gradient(
@@ -308,17 +240,12 @@ def masked_gradient(
     Returns (Z_x, Z_y, support): Z_x = fx dZ/du and Z_y = fy dZ/dv (normalised units when fx, fy
     are the focal lengths in pixels; pixel units for fx = fy = 1), float32, 0 where ``support``
     is False. ``support`` = pixel in ``mask`` with at least one valid central-difference pair in
-    each direction.
+    each direction. Pixels of ``mask`` must hold depths > 0 (as :func:`valid_mask` gives).
     """
-    valid = np.asarray(mask, dtype=bool)
-    m = np.ascontiguousarray(valid, dtype=F32)
-    d = np.ascontiguousarray(np.where(valid, depth, 0.0), dtype=F32)
-    ws = _Workspace(d.shape)
-    zx, zy = np.empty_like(d), np.empty_like(d)
-    sx, sy = np.empty(d.shape, dtype=bool), np.empty(d.shape, dtype=bool)
-    _pair_gradient_into(zx, sx, d, m, fx, 1, ws)
-    _pair_gradient_into(zy, sy, d, m, fy, 0, ws)
-    support = sx & sy & valid
+    d = _masked_depth(depth, mask)
+    zx, zy, sup = np.empty_like(d), np.empty_like(d), np.empty_like(d)
+    kernels.gradient(d, d, fx, fy, -1.0, 1, zx, zy, sup)
+    support = sup > 0.5
     zx *= support
     zy *= support
     return zx, zy, support
@@ -374,43 +301,6 @@ def _rows_into(
     return out
 
 
-def _rows_f32(
-    out: F32Array,
-    z: F32Array,
-    zx: F32Array,
-    zy: F32Array,
-    grid: _Grid,
-    a: int,
-    b: int,
-    weight: F32Array | None,
-    tmp: F32Array,
-) -> F32Array:
-    """:func:`_rows_into` for float32 pixels a:b of a grid, with fused OpenCV passes.
-
-    Same formula (L_Z = [n, P x n], optionally weighted) in 15 passes instead of 18:
-    ``cv2.accumulateProduct`` fuses "+= u v" and the grid's negated coordinates turn the
-    subtractions into such accumulations.
-    """
-    x, y, nx, ny = grid.x[a:b], grid.y[a:b], grid.neg_x[a:b], grid.neg_y[a:b]
-    r0, r1, r2, r3, r4, r5 = out
-    np.divide(F32(1.0) if weight is None else weight, z, out=tmp)  # w / Z
-    np.multiply(zx, tmp, out=r0)  # w n_x = w Z_x / Z
-    np.multiply(zy, tmp, out=r1)  # w n_y
-    np.multiply(nx, r0, out=r2)
-    cv2.accumulateProduct(ny, r1, r2)
-    r2 -= F32(1.0) if weight is None else weight  # w n_z = w (-1 - x n_x - y n_y)
-    np.multiply(y, r2, out=r3)
-    r3 -= r1
-    r3 *= z  # Z (y n_z - n_y)
-    np.multiply(nx, r2, out=r4)
-    r4 += r0
-    r4 *= z  # Z (n_x - x n_z)
-    np.multiply(x, r1, out=r5)
-    cv2.accumulateProduct(ny, r0, r5)
-    r5 *= z  # Z (x n_y - y n_x)
-    return out
-
-
 def interaction_matrix(
     Z: NDArray[np.floating],
     Zx: NDArray[np.floating],
@@ -441,24 +331,25 @@ def interaction_matrix(
 
 @dataclass
 class _Grid:
-    """Normalised coordinates of one set of intrinsics (and their negatives), flattened float32."""
+    """Normalised coordinates x = (u - cx) / fx of the columns and y = (v - cy) / fy of the
+    rows of one set of intrinsics, float32."""
 
-    x: F32Array
-    y: F32Array
-    neg_x: F32Array
-    neg_y: F32Array
+    xs: F32Array
+    ys: F32Array
 
 
 @dataclass
 class _Prepared:
-    """Per-map work: validity, smoothed map (filled: finite and > 0 everywhere), gradient."""
+    """Per-map work: the depth where valid (0 elsewhere: validity is dm > 0), the map the law
+    uses (finite and > 0 everywhere), and the gradient with its support (0/1: valid, a pair in
+    each direction, slope ok); the reference's gradient and support are computed only when the
+    interaction matrix uses them (``desired``, ``mean``)."""
 
-    valid: NDArray[np.bool_]
-    mask: F32Array  # valid as 0/1
+    dm: F32Array
     z: F32Array
-    zx: F32Array | None = None
-    zy: F32Array | None = None
-    support: NDArray[np.bool_] | None = None  # valid, gradient in both directions, slope ok
+    zx: F32Array
+    zy: F32Array
+    support: F32Array
 
 
 @dataclass
@@ -466,7 +357,6 @@ class _ReferenceCache:
     frame: DepthFrame
     prepared: _Prepared | None
     nonfinite: bool
-    rows: F32Array | None = None  # (6, h w) interaction at Z* (interaction == "desired")
 
 
 _HOLD_INFO = {"valid_pixels": 0}
@@ -475,10 +365,11 @@ _HOLD_INFO = {"valid_pixels": 0}
 class DenseDepthLaw:
     """Dense depth-map servoing law: ``step(frame, reference) -> LawOutput`` (camera-frame twist).
 
-    Pure apart from memoisation and scratch buffers: the reference map's preprocessing (and,
-    with ``interaction="desired"``, its interaction matrix) is computed once per reference frame
-    object (frames are immutable: pass a new DepthFrame for a new reference), the normalised
-    grids once per intrinsics. Not thread-safe (one instance per control loop).
+    Pure apart from memoisation and scratch buffers: the reference map's preprocessing (and its
+    gradient when the interaction matrix uses it) is computed once per reference frame object
+    (frames are immutable: pass a new DepthFrame for a new reference), the normalised grids once
+    per intrinsics. Not thread-safe (one instance per control loop). The passes over the image
+    are compiled (:mod:`depthservo.controllers.dense_kernels`).
 
     Every step returns a :class:`LawOutput` whose ``info`` holds: ``valid_pixels`` (pixels used),
     ``valid_fraction``, ``downweighted_fraction`` (used pixels with Tukey weight < 0.5),
@@ -497,6 +388,7 @@ class DenseDepthLaw:
         self._ref: _ReferenceCache | None = None
         self._ws: _Workspace | None = None
         self._c2f: CoarseToFineLaw | None = None
+        self._threads = kernels.clamp_threads(self._params.threads)
 
     @property
     def params(self) -> DenseDepthParams:
@@ -514,10 +406,9 @@ class DenseDepthLaw:
     def _grid(self, intr: CameraIntrinsics) -> _Grid:
         g = self._grids.get(intr)
         if g is None:
-            xg, yg = intr.normalised_grid()
-            x = np.ascontiguousarray(xg, dtype=F32).ravel()
-            y = np.ascontiguousarray(yg, dtype=F32).ravel()
-            g = _Grid(x=x, y=y, neg_x=-x, neg_y=-y)
+            xs = ((np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx).astype(F32)
+            ys = ((np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy).astype(F32)
+            g = _Grid(xs=xs, ys=ys)
             if len(self._grids) >= 4:
                 self._grids.clear()
             self._grids[intr] = g
@@ -528,65 +419,27 @@ class DenseDepthLaw:
             self._ws = _Workspace(shape)
         return self._ws
 
-    def _prepare(
-        self, depth: NDArray[np.floating], intr: CameraIntrinsics, gradient: bool, ws: _Workspace
-    ) -> _Prepared | None:
-        """Validity, smoothing (and gradient) of one map into ``ws``; None if NaN/inf is refused."""
-        p = self._params
-        d = np.ascontiguousarray(depth, dtype=F32)
-        # A finite sum proves every value finite (inf or NaN would propagate); else check exactly
-        # (the sum may also overflow on absurd but finite values).
-        with np.errstate(invalid="ignore", over="ignore"):
-            total = float(np.sum(d))
-        nonfinite = not math.isfinite(total) and not bool(np.isfinite(d).all())
-        if nonfinite and p.reject_non_finite:
-            return None
-        valid, t = ws.b("valid"), ws.b("tmp")
-        np.greater_equal(d, F32(p.min_depth), out=valid)  # NaN compares False (no warning)
-        np.less_equal(d, F32(p.max_depth), out=t)
-        valid &= t
-        mask_f = ws.f("mask")
-        np.copyto(mask_f, valid)
-        dm = ws.f("t2")
-        if nonfinite:
-            np.copyto(dm, 0.0)
-            np.copyto(dm, d, where=valid)
-        else:
-            np.multiply(d, mask_f, out=dm)
-        z = ws.f("z")
-        if p.smoothing:
-            _smooth_into(z, dm, mask_f, ws)
-        else:
-            np.subtract(F32(1.0), mask_f, out=z)  # 1 at invalid pixels keeps 1/Z finite
-            z += dm
-        prep = _Prepared(valid=valid, mask=mask_f, z=z)
-        if gradient:
-            zx, zy, sup, sy = ws.f("zx"), ws.f("zy"), ws.b("support"), ws.b("sup_y")
-            _pair_gradient_into(zx, sup, z, mask_f, intr.fx, 1, ws)
-            _pair_gradient_into(zy, sy, z, mask_f, intr.fy, 0, ws)
-            sup &= sy
-            sup &= valid
-            if p.max_depth_slope is not None:
-                _slope_ok_into(sy, z, zx, zy, p.max_depth_slope, ws)
-                sup &= sy
-            prep.zx, prep.zy, prep.support = zx, zy, sup
-        return prep
+    def _slope2(self) -> float:
+        """Squared slope bound of the support test, -1 without it."""
+        s = self._params.max_depth_slope
+        return -1.0 if s is None else s * s
 
     def _reference(self, reference: DepthFrame) -> _ReferenceCache:
         cache = self._ref
         if cache is not None and cache.frame is reference:
             return cache
-        mode = self._params.interaction
+        p = self._params
         ws = _Workspace(reference.depth.shape)  # owned by the cache, never reused for a frame
-        prep = self._prepare(reference.depth, reference.intrinsics, mode in ("desired", "mean"), ws)
-        cache = _ReferenceCache(frame=reference, prepared=prep, nonfinite=prep is None)
-        if prep is not None and mode == "desired":
-            zx, zy, _ = _gradients(prep)
-            g = self._grid(reference.intrinsics)
-            cache.rows = _rows_f32(
-                ws.rows("rows"), prep.z.ravel(), zx.ravel(), zy.ravel(), g, 0, g.x.size, None,
-                ws.f("t0").ravel(),
+        intr = reference.intrinsics
+        prep = _Prepared(dm=ws.f("dm"), z=ws.f("z"), zx=ws.f("zx"), zy=ws.f("zy"), support=ws.f("support"))
+        with kernels.threads(self._threads):
+            nonfinite = kernels.prepare_reference(
+                np.ascontiguousarray(reference.depth, dtype=F32), p.min_depth, p.max_depth, p.smoothing,
+                p.interaction in ("desired", "mean"), intr.fx, intr.fy, self._slope2(), self._threads,
+                prep.dm, prep.z, prep.zx, prep.zy, prep.support,
             )
+        nonfinite = nonfinite and p.reject_non_finite
+        cache = _ReferenceCache(frame=reference, prepared=None if nonfinite else prep, nonfinite=nonfinite)
         self._ref = cache
         return cache
 
@@ -632,67 +485,42 @@ class DenseDepthLaw:
             return LawOutput.hold(
                 StepStatus.NON_FINITE_INPUT, reason="reference depth holds NaN/inf", **_HOLD_INFO
             )
-        rp = ref.prepared
+        with kernels.threads(self._threads):
+            return self._step(frame, ref.prepared, intr)
+
+    def _step(self, frame: DepthFrame, rp: _Prepared, intr: CameraIntrinsics) -> LawOutput:
+        """The step once the inputs are checked and the reference is prepared."""
+        p = self._params
+        shape = intr.shape
         mode = p.interaction
         ws = self._workspace(shape)
-        cur = self._prepare(frame.depth, intr, mode in ("current", "mean"), ws)
-        if cur is None:
+        cur = _Prepared(dm=ws.f("dm"), z=ws.f("z"), zx=ws.f("zx"), zy=ws.f("zy"), support=ws.f("support"))
+        # Validity and smoothing of the current map, then the used pixels and the error
+        # e = Z - Z* (eq. 1) on the smoothed maps, NaN where unused (with the current map's
+        # gradient when the interaction matrix needs it), packed for the statistics.
+        err_img = np.empty(shape, dtype=F32)  # fresh: returned in info
+        nonfinite, n_both, n = kernels.current_pass(
+            np.ascontiguousarray(frame.depth, dtype=F32), p.min_depth, p.max_depth, p.smoothing,
+            p.reject_non_finite, rp.z, rp.dm, rp.support, mode in ("current", "mean"),
+            mode in ("desired", "mean"), intr.fx, intr.fy, self._slope2(), self._threads,
+            cur.dm, cur.z, cur.zx, cur.zy, err_img, ws.u("keys"), ws.lanes(self._threads),
+        )
+        if nonfinite and p.reject_non_finite:
             return LawOutput.hold(
                 StepStatus.NON_FINITE_INPUT, reason="current depth holds NaN/inf", **_HOLD_INFO
             )
         npix = shape[0] * shape[1]
         min_pixels = max(6, math.ceil(p.min_valid_fraction * npix))
-
-        used = ws.b("used")
-        np.logical_and(cur.valid, rp.valid, out=used)
-        n_both = int(np.count_nonzero(used))
         if n_both < min_pixels:
             return _too_few(n_both, npix, min_pixels, "valid in both maps")
-        if mode in ("current", "mean"):
-            used &= _gradients(cur)[2]
-        if mode in ("desired", "mean"):
-            used &= _gradients(rp)[2]
-        n = int(np.count_nonzero(used))
         if n < min_pixels:
             return _too_few(n, npix, min_pixels, "valid in both maps with a usable gradient")
-
-        # Error e = Z - Z* (eq. 1) on the smoothed maps: 0 where unused; NaN there in err_img.
-        used_f = ws.f("t3")  # scratch t0..t4 are free again after the preprocessing
-        np.copyto(used_f, used)
-        err = ws.f("t2")
-        np.subtract(cur.z, rp.z, out=err)
-        err *= used_f
-        with np.errstate(invalid="ignore", divide="ignore"):
-            err_img = np.divide(err, used_f)  # fresh: returned in info
-        # Tukey weights (eq. 13): median and MAD of the error, then the biweight.
-        med = masked_median(err_img, n)
-        dev = cv2.absdiff(err_img, med, dst=ws.f("t0"))  # |e - med|, NaN stays NaN
-        # (the 1e-12 m floor only matters with tukey_min_scale = 0 and MAD = 0: it gives the
-        # sigma -> 0 limit, weight 1 at the median and 0 elsewhere, without dividing by zero)
-        sigma = max(MAD_TO_SIGMA * masked_median(dev, n), p.tukey_min_scale, 1e-12)
-        grid = self._grid(intr)
-        if mode == "current":
-            zi, (zxi, zyi, _) = cur.z, _gradients(cur)
-        elif mode == "mean":
-            (czx, czy, _), (rzx, rzy, _) = _gradients(cur), _gradients(rp)
-            zi, zxi, zyi = ws.f("t4"), ws.f("t5"), ws.f("t6")
-            for dst, a, b in ((zi, cur.z, rp.z), (zxi, czx, rzx), (zyi, czy, rzy)):
-                np.add(a, b, out=dst)
-                dst *= F32(0.5)
-        else:
-            zi = zxi = zyi = cur.z  # unused: the rows at Z* are cached
         weights = np.empty(shape, dtype=F32)  # fresh: becomes the weight image of info
-        hmat, gvec, err_sq = self._normal_equations(
-            weights, dev, err, sigma, zi, zxi, zyi, grid, ref.rows, ws
+        med, sigma, hmat, gvec, err_sq, rejected, down = self._normal_equations(
+            weights, err_img, n, cur, rp, self._grid(intr), ws
         )
         error_norm = math.sqrt(max(err_sq, 0.0))
         error_rms = error_norm / math.sqrt(n)
-
-        n_out = npix - n  # unused pixels have weight 0
-        rejected = int(np.count_nonzero(np.equal(weights, 0.0, out=ws.b("tmp")))) - n_out
-        down = int(np.count_nonzero(np.less(weights, DOWNWEIGHT_LEVEL, out=ws.b("tmp")))) - n_out
-        with np.errstate(invalid="ignore"):
-            weight_img = np.divide(weights, used_f, out=weights)  # 0/0: NaN where unused
         info: dict[str, Any] = {
             "valid_pixels": n,
             "valid_fraction": n / npix,
@@ -702,7 +530,7 @@ class DenseDepthLaw:
             "error_rms": error_rms,
             "median": med,
             "scale": sigma,
-            "weights": weight_img,
+            "weights": weights,
             "error_image": err_img,
         }
         return self._solve(hmat, gvec, error_norm, error_rms, info)
@@ -710,58 +538,36 @@ class DenseDepthLaw:
     def _normal_equations(
         self,
         weights: F32Array,
-        dev: F32Array,
         err: F32Array,
-        sigma: float,
-        z: F32Array,
-        zx: F32Array,
-        zy: F32Array,
+        n: int,
+        cur: _Prepared,
+        ref: _Prepared,
         grid: _Grid,
-        ref_rows: F32Array | None,
         ws: _Workspace,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """Tukey weights into ``weights``, then H = (D L)^T (D L), g = (D L)^T D e and |D e|^2.
+    ) -> tuple[float, float, NDArray[np.float64], NDArray[np.float64], float, int, int]:
+        """Tukey weights (eq. 13) into ``weights`` (NaN where unused), then H = (D L)^T (D L),
+        g = (D L)^T D e and |D e|^2: (median, sigma, H, g, |D e|^2, rejected, down-weighted).
 
-        ``dev`` = |e - med(e)| (NaN where unused, hence weight 0), so w = fmax(1 - (dev / (c
-        sigma))^2, 0)^2 (eq. 13).
-
-        With A = [D L_Z, D e]^T (7 rows), the 7 x 7 Gram matrix A A^T holds H, g and |D e|^2:
-        its upper triangle is 28 dot products. (Level-3 BLAS is slow for this 7 x N shape, and
-        OpenBLAS runs matrix-vector products of this size on several threads, which collapses
-        when the cores are busy; its dot products stay on the calling thread.) Large images go
-        in chunks so that a chunk's rows are still in cache for the products. Sums in float64.
+        The median and MAD of the n used errors (packed by the current pass) give sigma =
+        max(1.4826 MAD, tukey_min_scale) and w = max(1 - ((e - med) / (c sigma))^2, 0)^2; L_Z is
+        taken at the current map, the desired one or their mean (``interaction``). With
+        A = [D L_Z, D e]^T (7 rows), the 7 x 7 Gram matrix A A^T holds H, g and |D e|^2; its
+        upper triangle is accumulated in one compiled pass, in float64
+        (:func:`depthservo.controllers.dense_kernels.robust_normal_equations`).
         """
         p = self._params
-        wf, devf, errf = weights.ravel(), dev.ravel(), err.ravel()
-        inv2 = 1.0 / (p.tukey_c * sigma) ** 2
-        zf, zxf, zyf = z.ravel(), zx.ravel(), zy.ravel()
-        npix = wf.size
-        chunk = -(-npix // -(-npix // _CHUNK))  # equal chunks of at most _CHUNK pixels
-        a_buf = ws.rows("dl", chunk, 7)
-        tmp_buf = ws.f("t0").ravel()
-        gram = np.zeros((7, 7))
-        for a in range(0, npix, chunk):
-            b = min(a + chunk, npix)
-            k = b - a
-            w = wf[a:b]
-            cv2.multiply(devf[a:b].reshape(1, k), devf[a:b].reshape(1, k), dst=w.reshape(1, k), scale=inv2)
-            np.subtract(F32(1.0), w, out=w)  # 1 - (u / c)^2
-            np.fmax(w, F32(0.0), out=w)  # |u| > c -> 0; NaN (unused) -> 0
-            np.multiply(w, w, out=w)
-            rows = a_buf[:, :k]
-            np.multiply(w, errf[a:b], out=rows[6])  # D e
-            if ref_rows is not None:
-                np.multiply(ref_rows[:, a:b], w, out=rows[:6])
-            else:
-                _rows_f32(rows[:6], zf[a:b], zxf[a:b], zyf[a:b], grid, a, b, w, tmp_buf[:k])
-            for i in range(7):
-                ri = rows[i]
-                for j in range(i, 7):
-                    gram[i, j] += np.dot(ri, rows[j])
-        lower = gram.T.copy()  # only the upper triangle was accumulated
-        np.fill_diagonal(lower, 0.0)
-        gram += lower
-        return gram[:6, :6], gram[:6, 6].copy(), float(gram[6, 6])
+        mode = p.interaction
+        a = ref if mode == "desired" else cur
+        b = ref if mode in ("desired", "mean") else cur
+        ca, cb = (0.5, 0.5) if mode == "mean" else (1.0, 0.0)
+        med, sigma, acc = kernels.robust_normal_equations(
+            ws.u("keys"), n, ws.lanes(self._threads), ws.u("cand"), p.tukey_c, MAD_TO_SIGMA,
+            p.tukey_min_scale, err, a.z, a.zx, a.zy, b.z, b.zx, b.zy, ca, cb, grid.xs, grid.ys,
+            self._threads, weights,
+        )
+        gram = kernels.gram_matrix(acc)
+        rejected, down = int(acc[28]), int(acc[29])
+        return med, sigma, gram[:6, :6], gram[:6, 6].copy(), float(gram[6, 6]), rejected, down
 
     def _solve(
         self, hmat: NDArray[np.float64], gvec: NDArray[np.float64], error_norm: float, error_rms: float,
@@ -806,13 +612,6 @@ def _output(status: StepStatus, twist: Twist, error_norm: float, info: dict[str,
         inlier_fraction=1.0 - float(info["rejected_fraction"]),
         valid_fraction=float(info["valid_fraction"]),
     )
-
-
-def _gradients(prep: _Prepared) -> tuple[F32Array, F32Array, NDArray[np.bool_]]:
-    """(Z_x, Z_y, support) of a map prepared with its gradient."""
-    if prep.zx is None or prep.zy is None or prep.support is None:
-        raise DepthServoError("dense depth law: a map prepared without its gradient was used with it (a bug)")
-    return prep.zx, prep.zy, prep.support
 
 
 def _too_few(n: int, npix: int, need: int, what: str) -> LawOutput:

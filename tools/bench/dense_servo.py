@@ -5,17 +5,26 @@ Tukey M-estimator, smoothing and gradient over valid pixels) on synthetic Kinect
 maps: a tilted table with spherical bumps and objects, ray-cast in closed form, with ~8 % missing
 pixels and 2 mm noise in the current map, the reference taken 4 cm / 3 deg away. The reference
 is fixed (its preprocessing is cached by the law, as in a servo loop); two current maps
-alternate. Figures (milliseconds of wall time, this machine):
+alternate. Machines differ: the ratios are what travel, every baseline is measured in the same
+run on the same maps, interleaved with the law (one baseline call, then a share of the law's
+calls) so that both see the same load. Figures (milliseconds of wall time, this machine), for
+SIZE = 320x240 and 640x480:
 
-* ``median_ms_320x240``, ``p95_ms_320x240``, ``median_ms_640x480``, ``p95_ms_640x480``;
-* ``reference_median_ms_320x240``: the straightforward float64 implementation
-  (:mod:`depthservo.controllers.dense_depth_reference`, np.linalg.pinv of the weighted N x 6 matrix) on the
-  same maps, and ``speedup_320x240`` = reference / fast;
-* ``max_twist_rel_diff_320x240``: |v_fast - v_ref| / |v_ref| on those maps (the fast law must
-  reproduce the oracle);
+* ``median_ms_SIZE``, ``p95_ms_SIZE``: the law's step;
+* ``reference_median_ms_SIZE``: the straightforward float64 implementation
+  (:mod:`depthservo.controllers.dense_depth_reference`, np.linalg.pinv of the weighted N x 6
+  matrix) on the same maps, and ``speedup_SIZE`` = reference / law;
+* ``max_twist_rel_diff_SIZE``: |v_law - v_ref| / |v_ref| on those maps (the law must reproduce
+  the oracle);
+* ``floor_ms_SIZE``: one pass that reads both depth maps and writes one float image (the memory
+  floor of any implementation), and ``floor_ratio_SIZE`` = law / floor;
+* ``first_call_ms``: the first step of the process, not in the medians: numba loads the law's
+  machine code from its cache (``__pycache__``), or compiles it on the first run after a change;
 * ``median_ms_320x240_desired`` / ``median_ms_320x240_mean``: the same step with the interaction
-  matrix at the desired map (cached per reference: no gradient of the current map, no rows to
-  build) or at the mean map.
+  matrix at the desired map (its gradient cached per reference: no gradient of the current map)
+  or at the mean map; ``median_ms_320x240_tuned``: the project's defaults
+  (:func:`depthservo.controllers.specs.tuned_dense_params`: coarse-to-fine over three levels, mean
+  interaction), a full step of the pyramid.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from numpy.typing import NDArray
 
 from depthservo.controllers.dense_depth import DenseDepthLaw, DenseDepthParams
 from depthservo.controllers.dense_depth_reference import reference_step
+from depthservo.controllers.specs import tuned_dense_params
 from depthservo.hal.kinematics import make_transform
 from depthservo.hal.types import CameraIntrinsics, DepthFrame
 
@@ -93,32 +103,72 @@ def _time(
     return out * 1e3, results
 
 
+def _interleaved(
+    fast: Callable[[DepthFrame], object], slow: Callable[[DepthFrame], object], frames: list[DepthFrame],
+    reps: int, reps_slow: int,
+) -> tuple[NDArray[np.float64], list[object], NDArray[np.float64], list[object]]:
+    """:func:`_time` of ``fast`` (``reps`` calls) and ``slow`` (``reps_slow``), one slow call
+    before each equal share of the fast ones."""
+    for f in frames:
+        fast(f)
+    fast_ms: list[NDArray[np.float64]] = []
+    slow_ms: list[NDArray[np.float64]] = []
+    fast_out: list[object] = []
+    slow_out: list[object] = [None] * len(frames)
+    share = max(reps // reps_slow, len(frames))
+    for i in range(reps_slow):
+        ms, slow_res = _time(slow, [frames[i % len(frames)]], 1, warmup=False)
+        slow_ms.append(ms)
+        slow_out[i % len(frames)] = slow_res[0]
+        ms, fast_out = _time(fast, frames, share, warmup=False)
+        fast_ms.append(ms)
+    return np.concatenate(fast_ms), fast_out, np.concatenate(slow_ms), slow_out
+
+
+def _floor(reference: DepthFrame, frames: list[DepthFrame], reps: int) -> float:
+    """Median ms of one pass reading both depth maps and writing one float image."""
+    out = np.empty_like(reference.depth)
+    ms, _ = _time(lambda f: np.subtract(f.depth, reference.depth, out=out), frames, reps)
+    return float(np.median(ms))
+
+
 def run(quick: bool = False) -> dict[str, float]:
-    """Figures of the module doc; ``quick`` uses few repetitions (about two seconds)."""
+    """Figures of the module doc; ``quick`` uses few repetitions (a few seconds)."""
     reps_small, reps_large, reps_ref = (40, 20, 2) if quick else (400, 200, 10)
     result: dict[str, float] = {}
     for width, height, reps in ((320, 240, reps_small), (640, 480, reps_large)):
+        size = f"{width}x{height}"
         reference, currents = _frames(width, height)
         law = DenseDepthLaw()
-        ms, fast = _time(lambda f, law=law, reference=reference: law.step(f, reference), currents, reps)
-        result[f"median_ms_{width}x{height}"] = float(np.median(ms))
-        result[f"p95_ms_{width}x{height}"] = float(np.percentile(ms, 95))
         if width == 320:
-            ref_ms, slow = _time(
-                lambda f, law=law, reference=reference: reference_step(f, reference, law.params),
-                currents, reps_ref, warmup=False,
-            )
-            result["reference_median_ms_320x240"] = float(np.median(ref_ms))
-            result["speedup_320x240"] = float(np.median(ref_ms) / np.median(ms))
-            diff = 0.0
-            for out, want in zip(fast, slow, strict=True):
-                v, v_ref = out.twist.vector, want.twist  # type: ignore[attr-defined]
-                diff = max(diff, float(np.linalg.norm(v - v_ref) / np.linalg.norm(v_ref)))
-            result["max_twist_rel_diff_320x240"] = diff
-            for mode in ("desired", "mean"):  # the other choices of the interaction matrix
-                other = DenseDepthLaw(DenseDepthParams(interaction=mode))
+            t0 = time.perf_counter()
+            law.step(currents[0], reference)
+            result["first_call_ms"] = (time.perf_counter() - t0) * 1e3
+        ms, fast, ref_ms, slow = _interleaved(
+            lambda f, law=law, reference=reference: law.step(f, reference),
+            lambda f, law=law, reference=reference: reference_step(f, reference, law.params),
+            currents, reps, reps_ref,
+        )
+        median = float(np.median(ms))
+        result[f"median_ms_{size}"] = median
+        result[f"p95_ms_{size}"] = float(np.percentile(ms, 95))
+        result[f"reference_median_ms_{size}"] = float(np.median(ref_ms))
+        result[f"speedup_{size}"] = float(np.median(ref_ms)) / median
+        diff = 0.0
+        for out, want in zip(fast, slow, strict=True):
+            v, v_ref = out.twist.vector, want.twist  # type: ignore[attr-defined]
+            diff = max(diff, float(np.linalg.norm(v - v_ref) / np.linalg.norm(v_ref)))
+        result[f"max_twist_rel_diff_{size}"] = diff
+        floor = _floor(reference, currents, reps)
+        result[f"floor_ms_{size}"] = floor
+        result[f"floor_ratio_{size}"] = median / floor
+        if width == 320:
+            others = {mode: DenseDepthParams(interaction=mode) for mode in ("desired", "mean")}
+            others["tuned"] = tuned_dense_params()
+            for name, params in others.items():
+                other = DenseDepthLaw(params)
                 ms_mode, _ = _time(
                     lambda f, law=other, reference=reference: law.step(f, reference), currents, reps
                 )
-                result[f"median_ms_320x240_{mode}"] = float(np.median(ms_mode))
+                result[f"median_ms_320x240_{name}"] = float(np.median(ms_mode))
     return result
