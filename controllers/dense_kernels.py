@@ -480,20 +480,41 @@ def _straddle(keys: np.ndarray, n: int, shift: int, mask: int, b1: int, b2: int)
     return hi1, lo2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _dev_key(k: np.uint32, dev: bool, med32: np.float32) -> np.uint32:
+    """``k``, or (``dev``) the key of |e - med| rounded to float32 for the error e keyed by k."""
+    if dev:
+        return _bits(np.float32(abs(_unkey(k) - med32))) | np.uint32(0x80000000)
+    return k
+
+
 @njit(cache=True, nogil=True)
-def _median_keys(keys: np.ndarray, n: int, hist: np.ndarray, cand: np.ndarray) -> float:
-    """Exact median of the float32 values keyed in ``keys[:n]``, given ``hist``, the counts of
-    their top 12 bits; ``cand`` is scratch."""
+def _median_keys(
+    keys: np.ndarray, n: int, hist: np.ndarray, cand: np.ndarray, dev: bool, med32: np.float32
+) -> float:
+    """Exact median of the float32 values keyed in ``keys[:n]`` (or, with ``dev``, of their
+    |e - med32|), given ``hist``, the counts of the top 12 bits of those keys; ``cand`` is
+    scratch. Only the bin holding the middle ranks is copied out (usually a small share)."""
     k1, k2 = (n - 1) // 2, n // 2
     b1, b2, below = _rank_bins(hist, k1, k2)
-    if b1 != b2:
-        ka, kb = _straddle(keys, n, _SHIFT1, _NB1 - 1, b1, b2)
+    if b1 != b2:  # the two middle ranks straddle two bins: last of the first, first of the second
+        hi1 = 0
+        lo2 = 0xFFFFFFFF
+        for i in range(n):
+            k = int(_dev_key(keys[i], dev, med32))
+            bk = k >> _SHIFT1
+            if bk == b1 and k > hi1:
+                hi1 = k
+            elif bk == b2 and k < lo2:
+                lo2 = k
+        ka, kb = hi1, lo2
     else:
         m = 0
         for i in range(n):
-            k = keys[i]
-            cand[m] = k
-            m += 1 if (k >> _SHIFT1) == b1 else 0
+            k = _dev_key(keys[i], dev, med32)
+            if (k >> _SHIFT1) == b1:
+                cand[m] = k
+                m += 1
         ka, kb = _select_keys(cand, m, k1 - below, k2 - below, _SHIFT1)
     return 0.5 * (np.float64(_unkey(np.uint32(ka))) + np.float64(_unkey(np.uint32(kb))))
 
@@ -503,15 +524,20 @@ def median_mad(keys: np.ndarray, n: int, lanes: np.ndarray, cand: np.ndarray) ->
     """(median of e, median of |e - median|) of the n errors keyed in ``keys[:n]`` with their
     first-level counts ``lanes`` (from :func:`error_pass`): exact, the mean of the two middle
     order statistics of the float32 values; |e - med| is rounded to float32. ``cand`` (uint32,
-    >= n) is scratch, ``keys`` is overwritten."""
-    med = _median_keys(keys, n, lanes.sum(axis=0).sum(axis=0), cand)
+    >= n) is scratch."""
+    zero = np.float32(0.0)
+    med = _median_keys(keys, n, lanes.sum(axis=0).sum(axis=0), cand, False, zero)
     med32 = np.float32(med)
     dev = np.zeros((4, _NB1), dtype=np.int32)
-    for i in range(n):
-        k = _bits(np.float32(abs(_unkey(keys[i]) - med32))) | np.uint32(0x80000000)
-        cand[i] = k
-        dev[i & 3, k >> _SHIFT1] += 1
-    return med, _median_keys(cand, n, dev.sum(axis=0), keys)
+    n4 = n - n % 4
+    for i in range(0, n4, 4):  # four interleaved counters: runs of one bin do not serialise
+        dev[0, _dev_key(keys[i], True, med32) >> _SHIFT1] += 1
+        dev[1, _dev_key(keys[i + 1], True, med32) >> _SHIFT1] += 1
+        dev[2, _dev_key(keys[i + 2], True, med32) >> _SHIFT1] += 1
+        dev[3, _dev_key(keys[i + 3], True, med32) >> _SHIFT1] += 1
+    for i in range(n4, n):
+        dev[0, _dev_key(keys[i], True, med32) >> _SHIFT1] += 1
+    return med, _median_keys(keys, n, dev.sum(axis=0), cand, True, med32)
 
 
 # --------------------------------------------------------------------------------------------
