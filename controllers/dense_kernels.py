@@ -40,12 +40,14 @@ from contextlib import contextmanager
 
 import numba
 import numpy as np
-from llvmlite import ir
+from llvmlite import ir  # type: ignore[import-untyped]
 from numba import njit, prange
 from numba.core import types
 from numba.extending import intrinsic
+from numpy.typing import NDArray
 
-from depthservo.hal.types import FloatArray
+F32Array = NDArray[np.float32]
+U32Array = NDArray[np.uint32]
 
 #: Added to the derivative's denominators: 0/EPS = 0 where there is no pair.
 EPS = np.float32(1e-20)
@@ -65,7 +67,7 @@ GRAM_SLOTS = 30
 
 def clamp_threads(n: int) -> int:
     """``n`` clamped to [1, numba's pool]."""
-    return max(1, min(int(n), int(numba.config.NUMBA_NUM_THREADS)))
+    return max(1, min(int(n), int(numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
 
 
 @contextmanager
@@ -96,7 +98,7 @@ def _block(b: int, nblk: int, h: int) -> tuple[int, int]:
 
 @njit(cache=True, nogil=True, parallel=True)
 def prepare(
-    depth: FloatArray, lo: float, hi: float, smoothing: bool, nblk: int, dm: FloatArray, z: FloatArray
+    depth: F32Array, lo: float, hi: float, smoothing: bool, nblk: int, dm: F32Array, z: F32Array
 ) -> bool:
     """The depth where valid (inside [lo, hi], lo > 0; NaN compares False), 0 elsewhere, into
     ``dm`` (so validity is dm > 0), and the map the law uses into ``z``; True if any value is
@@ -126,11 +128,12 @@ def prepare(
         bad[b] = nonfinite
     if smoothing:
         smooth(dm, nblk, z)
-    return bad.sum() > 0
+    any_bad: bool = bad.sum() > 0
+    return any_bad
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _smooth_at(dm: FloatArray, v: int, u: int) -> np.float32:
+def _smooth_at(dm: F32Array, v: int, u: int) -> np.float32:
     """The normalised filter at one pixel, with bounds checks (image border)."""
     h, w = dm.shape
     c = dm[v, u]
@@ -148,7 +151,7 @@ def _smooth_at(dm: FloatArray, v: int, u: int) -> np.float32:
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def smooth(dm: FloatArray, nblk: int, z: FloatArray) -> None:
+def smooth(dm: F32Array, nblk: int, z: F32Array) -> None:
     """filter(Z M) / filter(M) into ``z`` (1 where no neighbour is valid); ``dm`` = Z M, with
     M = dm > 0.
 
@@ -198,8 +201,8 @@ def smooth(dm: FloatArray, nblk: int, z: FloatArray) -> None:
 
 @njit(cache=True, nogil=True, inline="always")
 def _gradient_row(
-    z: FloatArray, dm: FloatArray, v: int, hx: float, hy: float, slope2: float,
-    zx: FloatArray, zy: FloatArray, sup: FloatArray,
+    z: F32Array, dm: F32Array, v: int, hx: float, hy: float, slope2: float,
+    zx: F32Array, zy: F32Array, sup: F32Array,
 ) -> None:
     """Row ``v`` of the masked derivative of ``z``: zx = fx dZ/du, zy = fy dZ/dv and support
     (0/1) in the 1-D rows ``zx``, ``zy``, ``sup``; valid pixels are dm > 0. hx = fx / 2,
@@ -255,8 +258,8 @@ def _gradient_row(
 
 @njit(cache=True, nogil=True, parallel=True)
 def gradient(
-    z: FloatArray, dm: FloatArray, fx: float, fy: float, slope2: float, nblk: int,
-    zx: FloatArray, zy: FloatArray, sup: FloatArray,
+    z: F32Array, dm: F32Array, fx: float, fy: float, slope2: float, nblk: int,
+    zx: F32Array, zy: F32Array, sup: F32Array,
 ) -> None:
     """The masked derivative of a whole map (see :func:`_gradient_row`)."""
     h = z.shape[0]
@@ -268,9 +271,9 @@ def gradient(
 
 @njit(cache=True, nogil=True)
 def prepare_reference(
-    depth: FloatArray, lo: float, hi: float, smoothing: bool, gradient_too: bool, fx: float, fy: float,
-    slope2: float, threads: int, dm: FloatArray, z: FloatArray, zx: FloatArray, zy: FloatArray,
-    sup: FloatArray,
+    depth: F32Array, lo: float, hi: float, smoothing: bool, gradient_too: bool, fx: float, fy: float,
+    slope2: float, threads: int, dm: F32Array, z: F32Array, zx: F32Array, zy: F32Array,
+    sup: F32Array,
 ) -> bool:
     """:func:`prepare` and (``gradient_too``) :func:`gradient` of the reference map in
     ``threads`` blocks; True if it holds NaN/inf."""
@@ -295,11 +298,11 @@ def _bits(typingctx, x):  # type: ignore[no-untyped-def]
 @intrinsic
 def _float(typingctx, k):  # type: ignore[no-untyped-def]
     """The float32 of IEEE bits given in the low 32 bits of an unsigned integer."""
-    if not isinstance(k, types.Integer) or k.signed:
+    if not isinstance(k, types.Integer) or k.signed:  # type: ignore[attr-defined]
         return None
 
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        low = builder.trunc(args[0], ir.IntType(32)) if k.bitwidth > 32 else args[0]
+        low = builder.trunc(args[0], ir.IntType(32)) if k.bitwidth > 32 else args[0]  # type: ignore[attr-defined]
         return builder.bitcast(low, ir.FloatType())
 
     return types.float32(k), codegen
@@ -308,7 +311,7 @@ def _float(typingctx, k):  # type: ignore[no-untyped-def]
 @njit(cache=True, nogil=True, inline="always")
 def _key(x: np.float32) -> np.uint32:
     """Order-preserving unsigned key of a float32 (negative values reversed below positive)."""
-    bits = _bits(x)
+    bits: np.uint32 = _bits(x)  # type: ignore[call-arg]
     if bits >> np.uint32(31):
         return ~bits
     return bits | np.uint32(0x80000000)
@@ -316,14 +319,14 @@ def _key(x: np.float32) -> np.uint32:
 
 @njit(cache=True, nogil=True, inline="always")
 def _unkey(k: np.uint32) -> np.float32:
-    return _float(k ^ np.uint32(0x80000000) if k >> np.uint32(31) else ~k)
+    return _float(k ^ np.uint32(0x80000000) if k >> np.uint32(31) else ~k)  # type: ignore[call-arg]
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def error_pass(
-    zc: FloatArray, dmc: FloatArray, zr: FloatArray, dmr: FloatArray, sup_r: FloatArray,
+    zc: F32Array, dmc: F32Array, zr: F32Array, dmr: F32Array, sup_r: F32Array,
     current_gradient: bool, need_sup_r: bool, fx: float, fy: float, slope2: float, nblk: int,
-    zxc: FloatArray, zyc: FloatArray, err: FloatArray, keys: np.ndarray, lanes: np.ndarray,
+    zxc: F32Array, zyc: F32Array, err: F32Array, keys: np.ndarray, lanes: np.ndarray,
 ) -> tuple[int, int]:
     """Pixels used and e = Zc - Zr (eq. 1) into ``err`` (NaN where unused), the keys of the
     used errors packed into ``keys`` (uint32, h w) and counted in ``lanes`` (nblk, 4, 4096: the
@@ -376,10 +379,10 @@ def error_pass(
 
 @njit(cache=True, nogil=True)
 def current_pass(
-    depth: FloatArray, lo: float, hi: float, smoothing: bool, reject_non_finite: bool,
-    zr: FloatArray, dmr: FloatArray, sup_r: FloatArray, current_gradient: bool, need_sup_r: bool,
+    depth: F32Array, lo: float, hi: float, smoothing: bool, reject_non_finite: bool,
+    zr: F32Array, dmr: F32Array, sup_r: F32Array, current_gradient: bool, need_sup_r: bool,
     fx: float, fy: float, slope2: float, threads: int,
-    dm: FloatArray, z: FloatArray, zx: FloatArray, zy: FloatArray, err: FloatArray,
+    dm: F32Array, z: F32Array, zx: F32Array, zy: F32Array, err: F32Array,
     keys: np.ndarray, lanes: np.ndarray,
 ) -> tuple[bool, int, int]:
     """:func:`prepare` of the current map then :func:`error_pass` against the reference, in
@@ -484,7 +487,7 @@ def _straddle(keys: np.ndarray, n: int, shift: int, mask: int, b1: int, b2: int)
 def _dev_key(k: np.uint32, dev: bool, med32: np.float32) -> np.uint32:
     """``k``, or (``dev``) the key of |e - med| rounded to float32 for the error e keyed by k."""
     if dev:
-        return _bits(np.float32(abs(_unkey(k) - med32))) | np.uint32(0x80000000)
+        return _bits(np.float32(abs(_unkey(k) - med32))) | np.uint32(0x80000000)  # type: ignore[call-arg]
     return k
 
 
@@ -507,13 +510,13 @@ def _median_keys(
                 hi1 = k
             elif bk == b2 and k < lo2:
                 lo2 = k
-        ka, kb = hi1, lo2
+        ka, kb = int(hi1), int(lo2)
     else:
         m = 0
         for i in range(n):
-            k = _dev_key(keys[i], dev, med32)
-            if (k >> _SHIFT1) == b1:
-                cand[m] = k
+            kd = _dev_key(keys[i], dev, med32)
+            if (kd >> _SHIFT1) == b1:
+                cand[m] = kd
                 m += 1
         ka, kb = _select_keys(cand, m, k1 - below, k2 - below, _SHIFT1)
     return 0.5 * (np.float64(_unkey(np.uint32(ka))) + np.float64(_unkey(np.uint32(kb))))
@@ -547,10 +550,10 @@ def median_mad(keys: np.ndarray, n: int, lanes: np.ndarray, cand: np.ndarray) ->
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=_SUM_MATH)
 def normal_equations(
-    err: FloatArray, med: float, inv_c_sigma2: float,
-    za: FloatArray, zxa: FloatArray, zya: FloatArray,
-    zb: FloatArray, zxb: FloatArray, zyb: FloatArray, ca: float, cb: float,
-    xs: FloatArray, ys: FloatArray, nblk: int, weights: FloatArray,
+    err: F32Array, med: float, inv_c_sigma2: float,
+    za: F32Array, zxa: F32Array, zya: F32Array,
+    zb: F32Array, zxb: F32Array, zyb: F32Array, ca: float, cb: float,
+    xs: F32Array, ys: F32Array, nblk: int, weights: F32Array,
 ) -> np.ndarray:
     """Tukey weights into ``weights`` (NaN where e is NaN) and the GRAM_SLOTS accumulators.
 
@@ -638,16 +641,17 @@ def normal_equations(
         p[27] = a66
         p[28] = rejected
         p[29] = down
-    return part.sum(axis=0)
+    total: NDArray[np.float64] = part.sum(axis=0)
+    return total
 
 
 @njit(cache=True, nogil=True)
 def robust_normal_equations(
     keys: np.ndarray, n: int, lanes: np.ndarray, cand: np.ndarray,
-    tukey_c: float, mad_to_sigma: float, min_scale: float, err: FloatArray,
-    za: FloatArray, zxa: FloatArray, zya: FloatArray,
-    zb: FloatArray, zxb: FloatArray, zyb: FloatArray, ca: float, cb: float,
-    xs: FloatArray, ys: FloatArray, threads: int, weights: FloatArray,
+    tukey_c: float, mad_to_sigma: float, min_scale: float, err: F32Array,
+    za: F32Array, zxa: F32Array, zya: F32Array,
+    zb: F32Array, zxb: F32Array, zyb: F32Array, ca: float, cb: float,
+    xs: F32Array, ys: F32Array, threads: int, weights: F32Array,
 ) -> tuple[float, float, np.ndarray]:
     """:func:`median_mad`, Tukey's scale sigma = max(mad_to_sigma MAD, min_scale, 1e-12) and
     :func:`normal_equations` in ``threads`` blocks: (median, sigma, accumulators). (The
@@ -673,6 +677,7 @@ def _symmetric_index() -> np.ndarray:
 _SYMMETRIC = _symmetric_index()
 
 
-def gram_matrix(acc: np.ndarray) -> np.ndarray:
+def gram_matrix(acc: NDArray[np.float64]) -> NDArray[np.float64]:
     """The symmetric 7 x 7 matrix of the 28 upper-triangle sums of :func:`normal_equations`."""
-    return acc[_SYMMETRIC]
+    gram: NDArray[np.float64] = acc[_SYMMETRIC]
+    return gram
