@@ -320,7 +320,8 @@ def interaction_matrix(
     n = arrays[0].size
     if any(a.size != n for a in arrays):
         raise ValueError("interaction_matrix: Z, Zx, Zy, x, y must have the same number of elements")
-    rows = _rows_into(np.empty((6, n)), *arrays, None, np.empty(n))
+    z, zx, zy, x, y = arrays
+    rows = _rows_into(np.empty((6, n)), z, zx, zy, x, y, None, np.empty(n))
     return np.ascontiguousarray(rows.T)
 
 

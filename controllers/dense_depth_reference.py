@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +29,9 @@ from numpy.typing import NDArray
 from depthservo.controllers.base import StepStatus
 from depthservo.controllers.dense_depth import DenseDepthParams
 from depthservo.hal.types import DepthFrame
+
+#: A depth map or flat pixel array of any float precision (the reference computes in float64).
+Array = NDArray[np.floating[Any]]
 
 _G = np.array([1.0, 2.0, 1.0])
 
@@ -49,20 +53,20 @@ class ReferenceResult:
     gain: float = math.nan
 
 
-def _shift(a: NDArray, dv: int, du: int, fill: float = 0.0) -> NDArray:
+def _shift(a: Array, dv: int, du: int, fill: float = 0.0) -> Array:
     """out[v, u] = a[v + dv, u + du], ``fill`` outside the image."""
     h, w = a.shape
     p = np.pad(a, 1, constant_values=fill)
     return p[1 + dv : 1 + dv + h, 1 + du : 1 + du + w]
 
 
-def reference_valid(depth: NDArray, params: DenseDepthParams) -> NDArray[np.bool_]:
+def reference_valid(depth: Array, params: DenseDepthParams) -> NDArray[np.bool_]:
     d = depth.astype(np.float64)
     with np.errstate(invalid="ignore"):
         return np.isfinite(d) & (d > 0) & (d >= params.min_depth) & (d <= params.max_depth)
 
 
-def reference_smooth(depth: NDArray, mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+def reference_smooth(depth: Array, mask: NDArray[np.bool_]) -> NDArray[np.float64]:
     """Normalised 3x3 Gaussian; the value at valid pixels, 0 elsewhere."""
     z = np.where(mask, depth.astype(np.float64), 0.0)
     m = mask.astype(np.float64)
@@ -77,7 +81,7 @@ def reference_smooth(depth: NDArray, mask: NDArray[np.bool_]) -> NDArray[np.floa
 
 
 def reference_gradient(
-    z: NDArray, mask: NDArray[np.bool_], fx: float, fy: float
+    z: Array, mask: NDArray[np.bool_], fx: float, fy: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """(Z_x, Z_y, support): fx dZ/du and fy dZ/dv over valid pairs; support needs both."""
     z = np.where(mask, z, 0.0)
@@ -103,17 +107,17 @@ def reference_gradient(
     return np.where(support, zx, 0.0), np.where(support, zy, 0.0), support
 
 
-def reference_interaction(Z: NDArray, Zx: NDArray, Zy: NDArray, x: NDArray, y: NDArray) -> NDArray:
+def reference_interaction(Z: Array, Zx: Array, Zy: Array, x: Array, y: Array) -> Array:
     """Eq. 7: L_Z = L_PZ - Z_x L_x - Z_y L_y, rows stacked (eq. 11); 1-D inputs of length N."""
     zero = np.zeros_like(Z)
     one = np.ones_like(Z)
     L_x = np.stack([-one / Z, zero, x / Z, x * y, -(1 + x**2), y], axis=1)  # eq. 8
     L_y = np.stack([zero, -one / Z, y / Z, 1 + y**2, -x * y, -x], axis=1)  # eq. 9
     L_PZ = np.stack([zero, zero, -one, -y * Z, x * Z, zero], axis=1)  # eq. 10
-    return L_PZ - Zx[:, None] * L_x - Zy[:, None] * L_y
+    return np.asarray(L_PZ - Zx[:, None] * L_x - Zy[:, None] * L_y, dtype=np.float64)
 
 
-def reference_tukey(residuals: NDArray, c: float, min_scale: float) -> tuple[NDArray, float, float]:
+def reference_tukey(residuals: Array, c: float, min_scale: float) -> tuple[Array, float, float]:
     """Tukey weights of 1-D residuals: (weights, median, sigma), sigma = max(1.4826 MAD, min_scale)."""
     med = float(np.median(residuals))
     sigma = max(1.4826 * float(np.median(np.abs(residuals - med))), min_scale)
@@ -125,8 +129,8 @@ def reference_tukey(residuals: NDArray, c: float, min_scale: float) -> tuple[NDA
 
 
 def _prepared(
-    depth: NDArray, frame: DepthFrame, params: DenseDepthParams
-) -> tuple[NDArray[np.bool_], NDArray, NDArray, NDArray, NDArray[np.bool_]]:
+    depth: Array, frame: DepthFrame, params: DenseDepthParams
+) -> tuple[NDArray[np.bool_], Array, Array, Array, NDArray[np.bool_]]:
     """(valid, smoothed Z, Z_x, Z_y, support incl. the depth-slope test) of one map."""
     mask = reference_valid(depth, params)
     z = reference_smooth(depth, mask) if params.smoothing else np.where(mask, depth.astype(np.float64), 0.0)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -132,6 +133,14 @@ def _floor(reference: DepthFrame, frames: list[DepthFrame], reps: int) -> float:
     return float(np.median(ms))
 
 
+def _law_step(law: DenseDepthLaw, reference: DepthFrame, frame: DepthFrame) -> object:
+    return law.step(frame, reference)
+
+
+def _reference_step(law: DenseDepthLaw, reference: DepthFrame, frame: DepthFrame) -> object:
+    return reference_step(frame, reference, law.params)
+
+
 def run(quick: bool = False) -> dict[str, float]:
     """Figures of the module doc; ``quick`` uses few repetitions (a few seconds)."""
     reps_small, reps_large, reps_ref = (40, 20, 2) if quick else (400, 200, 10)
@@ -145,8 +154,7 @@ def run(quick: bool = False) -> dict[str, float]:
             law.step(currents[0], reference)
             result["first_call_ms"] = (time.perf_counter() - t0) * 1e3
         ms, fast, ref_ms, slow = _interleaved(
-            lambda f, law=law, reference=reference: law.step(f, reference),
-            lambda f, law=law, reference=reference: reference_step(f, reference, law.params),
+            partial(_law_step, law, reference), partial(_reference_step, law, reference),
             currents, reps, reps_ref,
         )
         median = float(np.median(ms))
@@ -167,8 +175,6 @@ def run(quick: bool = False) -> dict[str, float]:
             others["tuned"] = tuned_dense_params()
             for name, params in others.items():
                 other = DenseDepthLaw(params)
-                ms_mode, _ = _time(
-                    lambda f, law=other, reference=reference: law.step(f, reference), currents, reps
-                )
+                ms_mode, _ = _time(partial(_law_step, other, reference), currents, reps)
                 result[f"median_ms_320x240_{name}"] = float(np.median(ms_mode))
     return result
