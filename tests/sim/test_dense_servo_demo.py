@@ -174,10 +174,13 @@ def test_bad_resolution_option_is_a_clear_error() -> None:
     assert "--resolution" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_sweep_refuses_single_run_viewer_and_recording(tmp_path: Path) -> None:
+def test_sweep_records_every_start_in_its_own_folder(tmp_path: Path) -> None:
     rig = str(REPO / "configs" / "viper650_kinect_dense.yaml")
-    proc = run_cli("sweep", rig, "--starts", "2", "--record", str(tmp_path / "bag"),
+    bags = tmp_path / "bags"
+    proc = run_cli("sweep", rig, "--starts", "2", "--seed", "4", "--resolution", "80x60",
+                   "--max-iterations", "5", "--quiet", "--record", str(bags), "--record-format", "tum",
                    "--out", str(tmp_path / "s"))
-    assert proc.returncode == 2
-    assert "--record watch a single run" in proc.stderr and "depthservo run CONFIG --seed N" in proc.stderr
-    assert not (tmp_path / "s").exists() and not (tmp_path / "bag").exists()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for seed in (4, 5):
+        listed = (bags / f"seed_{seed}" / "depth.txt").read_text().splitlines()
+        assert len([line for line in listed if not line.startswith("#")]) >= 5  # one frame a step

@@ -40,3 +40,14 @@ def test_summary_has_exactly_the_issue_fields(tmp_path: Path) -> None:
     assert summary["p95_final_rotation_deg"] == pytest.approx(0.47)  # numpy linear percentile
     assert summary["median_iterations"] == pytest.approx(101.5)
     assert plot_basin(tmp_path, rows, ((0.05, 0.15), (5.0, 22.0), "paper's range")).stat().st_size > 10_000
+
+
+def test_each_start_watches_into_its_own_files() -> None:
+    from depthservo.tools.experiments.watch import Watch
+
+    assert not Watch().any and Watch(viewer=True).any
+    watch = Watch(viewer_save=Path("runs/sweep.rrd"), record=Path("runs/bags"), record_format="tum")
+    start = watch.for_start(7)
+    assert start.viewer_save == Path("runs/sweep_seed7.rrd") and start.record == Path("runs/bags/seed_7")
+    assert start.record_format == "tum" and not start.viewer
+    assert Watch(viewer=True).for_start(3) == Watch(viewer=True)  # live: one viewer, nothing to rename

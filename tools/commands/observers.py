@@ -10,14 +10,15 @@ display (:mod:`.progress`) is on unless ``--quiet``.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
 from depthservo.controllers.loop import StepObserver
 from depthservo.hal.config import RigConfig
 from depthservo.tools.commands.progress import progress_display
+from depthservo.tools.experiments.watch import Watch, watch_observers
 
 
 def add_observer_flags(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +35,17 @@ def add_observer_flags(parser: argparse.ArgumentParser) -> None:
                        help="format of --record (mcap opens in Foxglove)")
 
 
+def watch_from_args(args: argparse.Namespace) -> Watch:
+    """The :class:`Watch` of the ``--viewer`` / ``--viewer-save`` / ``--record`` flags."""
+    return Watch(
+        viewer=getattr(args, "viewer", None) == "rerun",
+        viewer_save=getattr(args, "viewer_save", None),
+        viewer_every=getattr(args, "viewer_every", 1),
+        record=getattr(args, "record", None),
+        record_format=getattr(args, "record_format", "mcap"),
+    )
+
+
 def _max_iterations(config: RigConfig) -> int | None:
     params = config.controller.params if config.controller is not None else {}
     value = (params.get("policy") or {}).get("max_iterations") if isinstance(params, dict) else None
@@ -45,33 +57,11 @@ def step_observers(
     args: argparse.Namespace, experiment: Any, config: RigConfig
 ) -> Iterator[list[StepObserver]]:
     """The observers the flags ask for, closed (progress stopped, files flushed) after the block."""
-    observers: list[StepObserver] = []
-    closers: list[Callable[[], None]] = []
-    try:
+    with ExitStack() as stack:
+        observers: list[StepObserver] = []
         if not getattr(args, "quiet", False):
             progress = progress_display(_max_iterations(config))
+            stack.callback(progress.close)
             observers.append(progress)
-            closers.append(progress.close)
-        viewer = getattr(args, "viewer", None)
-        save = getattr(args, "viewer_save", None)
-        if viewer is not None or save is not None:
-            from depthservo.tools.viewer import open_viewer
-
-            view, close = open_viewer(
-                f"depthservo/{config.name}", spawn=viewer == "rerun", save=save,
-                reference=lambda: getattr(experiment, "reference", None),
-                every=getattr(args, "viewer_every", 1),
-            )
-            observers.append(view)
-            closers.append(close)
-        record = getattr(args, "record", None)
-        if record is not None:
-            from depthservo.tools.recording import RecordingObserver, open_recording
-
-            recorder = RecordingObserver(open_recording(record, args.record_format))
-            observers.append(recorder)
-            closers.append(recorder.close)
+        observers.extend(stack.enter_context(watch_observers(watch_from_args(args), experiment, config)))
         yield observers
-    finally:
-        for close in reversed(closers):
-            close()

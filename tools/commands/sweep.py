@@ -8,7 +8,9 @@ rig options are those of ``depthservo run CONFIG`` (``--law paper``, ``--start-r
 from the same starts (seed 001: the grasp layouts x two-phase / dense alone, ``--sweep-layouts``,
 ``--sweep-switch-thresholds 0.01,0.03,0.1`` for the threshold study) and writes its own report
 and figures. Exit status 1 when a run reported convergence that ground truth refutes (a false
-convergence), else 0. The machinery is
+convergence), else 0. ``--viewer rerun`` shows every start as its own recording in one Rerun
+viewer; ``--viewer-save FILE.rrd`` and ``--record DIR`` write one file / bag per start
+(``FILE_seed<N>.rrd``, ``DIR/seed_<N>``). The machinery is
 :mod:`depthservo.tools.experiments.sweep`.
 """
 
@@ -21,8 +23,10 @@ from pathlib import Path
 from typing import Any
 
 from depthservo.hal.config import load_rig
+from depthservo.tools.commands.observers import watch_from_args
 from depthservo.tools.commands.overrides import apply_overrides
 from depthservo.tools.experiments.base import check_output_folder, experiment_for
+from depthservo.tools.experiments.watch import Watch
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -50,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     parser.add_argument("--starts", type=int, default=50, help="number of seeded starts (default 50)")
     parser.add_argument("--workers", type=int, default=None, help="parallel processes (default: the cores)")
     rig_args = parser.parse_args(args.rest)
-    _refuse_per_run_observers(parser, rig_args)
+    watch = _sweep_watch(rig_args)
     config = apply_overrides(config, rig_args, flags, args.config)
     out = rig_args.out if rig_args.out is not None else Path("out") / f"{config.name}_sweep"
     check_output_folder(out)
@@ -61,9 +65,9 @@ def run(args: argparse.Namespace) -> int:
     box = start_box() if callable(start_box) else None
     plan = sweep.sweep_plan(experiment, config, args.config)
     if plan is not None:
-        return _run_plan(experiment, plan, args.config, rig_args, seed, out, box, config.name)
+        return _run_plan(experiment, plan, args.config, rig_args, seed, out, box, config.name, watch)
     with _progress(rig_args.starts, rig_args.quiet) as on_row:
-        rows = sweep.run_sweep(config, args.config, rig_args.starts, seed, rig_args.workers, on_row)
+        rows = sweep.run_sweep(config, args.config, rig_args.starts, seed, rig_args.workers, on_row, watch)
     summary = sweep.sweep_summary(rows)
     sweep.write_sweep(out, summary)
     sweep.plot_basin(out, rows, box, f"{config.name}: {len(rows)} starts")
@@ -73,13 +77,13 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_plan(
     experiment: Any, plan: dict[str, Any], source: str, rig_args: argparse.Namespace, seed: int | None,
-    out: Path, box: Any, name: str,
+    out: Path, box: Any, name: str, watch: Watch | None = None,
 ) -> int:
     """An experiment's sweep plan: its variants from the same starts, its report and figures."""
     from depthservo.tools.experiments import sweep
 
     with _progress(rig_args.starts * len(plan), rig_args.quiet) as on_row:
-        by_variant = sweep.run_plan(plan, source, rig_args.starts, seed, rig_args.workers, on_row)
+        by_variant = sweep.run_plan(plan, source, rig_args.starts, seed, rig_args.workers, on_row, watch)
     summary = experiment.sweep_report(by_variant)
     sweep.write_sweep(out, summary)
     title = f"{name}: {rig_args.starts} starts x {len(plan)} variants"
@@ -105,16 +109,15 @@ def _run_plan(
     return 1 if false_converged else 0
 
 
-def _refuse_per_run_observers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """``--viewer``/``--record`` watch one run; a sweep runs many in other processes: refuse them."""
-    given = [flag for flag, dest in (("--viewer", "viewer"), ("--viewer-save", "viewer_save"),
-                                     ("--record", "record")) if getattr(args, dest, None) is not None]
-    if given:
-        parser.error(
-            f"{', '.join(given)} watch a single run; a sweep runs its starts in parallel processes. "
-            "Re-run the start you want to see with `depthservo run CONFIG --seed N "
-            f"{given[0]} ...` (the sweep's seed column names it)."
-        )
+def _sweep_watch(args: argparse.Namespace) -> Watch | None:
+    """The viewer and recording flags for every start: each start its own Rerun recording (one live
+    viewer shows them side by side), ``FILE_seed<N>.rrd`` and ``DIR/seed_<N>``."""
+    watch = watch_from_args(args)
+    if watch.viewer or watch.viewer_save is not None:
+        from depthservo.tools.viewer import load_rerun
+
+        load_rerun()  # the viewer extra missing: say so now, not once per start
+    return watch if watch.any else None
 
 
 @contextmanager

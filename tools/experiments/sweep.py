@@ -40,6 +40,7 @@ import math
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,7 @@ import numpy as np
 from depthservo.hal.config import RigConfig, parse_rig
 from depthservo.hal.errors import ConfigError, DepthServoError
 from depthservo.tools.experiments.base import RunContext, experiment_for, jsonable, write_json
+from depthservo.tools.experiments.watch import Watch, watch_observers
 
 log = logging.getLogger(__name__)
 
@@ -100,11 +102,13 @@ def seeded_config(config: RigConfig, seed: int, source: str = "<rig>") -> RigCon
     return parse_rig(data, source)
 
 
-def run_start(config_data: Mapping[str, Any], source: str, seed: int) -> Row:
-    """One start of an experiment sweep (in a child process): the run's summary as a row."""
+def run_start(config_data: Mapping[str, Any], source: str, seed: int, watch: Watch | None = None) -> Row:
+    """One start of an experiment sweep (in a child process): the run's summary as a row.
+    ``watch``: the viewer / recording of the sweep, with this start's own files and recording."""
     config = seeded_config(parse_rig(dict(config_data), source), seed, source)
     experiment, _ = experiment_for(config, source)
-    summary = dict(experiment.run(RunContext(config, source, None)).summary())
+    with watch_observers((watch or Watch()).for_start(seed), experiment, config) as observers:
+        summary = dict(experiment.run(RunContext(config, source, None, observers)).summary())
     missing = [k for k in ROW_FIELDS if k not in summary]
     if missing:
         raise ConfigError(source, "experiment.type", f"its result has no {', '.join(missing)}: not sweepable")
@@ -167,16 +171,18 @@ def run_sweep(
     seed: int | None = None,
     workers: int | None = None,
     on_row: Callable[[Row], None] | None = None,
+    watch: Watch | None = None,
 ) -> list[Row]:
     """The rig's experiment from ``starts`` seeded starts (seeds seed, seed + 1, ...; default: the
-    rig's experiment seed) in parallel (:func:`run_parallel`). Rows by seed."""
+    rig's experiment seed) in parallel (:func:`run_parallel`). Rows by seed. ``watch``: each
+    start's viewer recording and bag (:meth:`Watch.for_start`)."""
     check_sweepable(config, source)
     if starts < 1:
         raise ConfigError(source, "--starts", f"need at least one start, got {starts}")
     if seed is None:
         _, params = experiment_for(config, source)
         seed = int(getattr(params, "seed", 0))
-    job = partial(run_start, config.model_dump(mode="json"), source)
+    job = partial(run_start, config.model_dump(mode="json"), source, watch=watch)
     return run_parallel(job, range(seed, seed + starts), workers, on_row)
 
 
@@ -193,10 +199,23 @@ def run_plan(
     seed: int | None = None,
     workers: int | None = None,
     on_row: Callable[[Row], None] | None = None,
+    watch: Watch | None = None,
 ) -> dict[str, list[Row]]:
     """Every variant of a plan from the same ``starts`` seeded starts (:func:`run_sweep`, variant
     after variant); rows by variant, each variant's by seed."""
-    return {name: run_sweep(config, source, starts, seed, workers, on_row) for name, config in plan.items()}
+    return {
+        name: run_sweep(config, source, starts, seed, workers, on_row, _variant_watch(watch, name))
+        for name, config in plan.items()
+    }
+
+
+def _variant_watch(watch: Watch | None, variant: str) -> Watch | None:
+    """A plan variant's files in their own folder (``DIR/<variant>/seed_N``, ``<variant>_run.rrd``)."""
+    if watch is None:
+        return None
+    safe = variant.replace("/", "_")
+    save = watch.viewer_save.with_name(f"{safe}_{watch.viewer_save.name}") if watch.viewer_save else None
+    return replace(watch, viewer_save=save, record=watch.record / safe if watch.record else None)
 
 
 def _finite(rows: Sequence[Row], key: str, scale: float = 1.0) -> np.ndarray:
