@@ -23,12 +23,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
 from depthservo.estimation.heading import wrap
 from depthservo.estimation.paper_navigator import FrameFeatures, FrameOutcome, MotionStep
-
-FloatArray = NDArray[np.float64]
+from depthservo.hal.types import FloatArray
 
 
 class EncoderOdometry:

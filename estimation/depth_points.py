@@ -21,9 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from depthservo.hal.types import CameraIntrinsics
-
-FloatArray = NDArray[np.float64]
+from depthservo.hal.types import CameraIntrinsics, FloatArray
 
 
 def bilateral_depth(

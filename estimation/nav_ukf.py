@@ -44,12 +44,11 @@ from typing import cast
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.hal.errors import ValidationError
+from depthservo.hal.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 PX, PY, ROLL, PITCH, YAW, B_ROLL, B_PITCH, B_YAW = range(8)
 ANGLES = (ROLL, PITCH, YAW)
 

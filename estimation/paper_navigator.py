@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.estimation.dvg import ManhattanHeading
@@ -43,10 +42,9 @@ from depthservo.estimation.icp_odometry import IcpOdometry, IcpStep
 from depthservo.estimation.nav_ukf import IcpGate, PaperUkf, PaperUkfNoise
 from depthservo.estimation.vp_gyro import VanishingPointDvg, VpDvgResult, VpDvgSettings
 from depthservo.hal.kinematics import make_transform
-from depthservo.hal.types import DepthFrame, ImuSample, WheelOdometry
+from depthservo.hal.types import DepthFrame, FloatArray, ImuSample, WheelOdometry
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 HeadingSource = Literal["vp", "normals", "none"]
 
 

@@ -33,11 +33,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from depthservo.hal.types import CameraIntrinsics
-
-FloatArray = NDArray[np.float64]
+from depthservo.hal.types import CameraIntrinsics, FloatArray
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from depthservo.estimation.depth_points import PointCloudSettings, depth_cloud
@@ -51,9 +50,7 @@ from depthservo.estimation.vanishing_point import (
     vp_direction,
     yaw_pitch,
 )
-from depthservo.hal.types import DepthFrame
-
-FloatArray = NDArray[np.float64]
+from depthservo.hal.types import DepthFrame, FloatArray
 
 
 class VpDvgSettings(BaseModel):

@@ -38,6 +38,7 @@ from depthservo.hal.errors import ConfigError
 from depthservo.hal.interfaces import DepthCamera, GroundTruth, Imu, WheeledBase
 from depthservo.hal.kinematics import make_transform
 from depthservo.hal.rig import Rig, build_rig
+from depthservo.hal.types import FloatArray
 from depthservo.sim_backends.world import WORLD_RESOURCE
 from depthservo.tools.experiments.base import RunContext
 from depthservo.tools.experiments.navigation import report
@@ -46,7 +47,6 @@ from depthservo.tools.experiments.navigation.params import NavigationParams
 from depthservo.tools.experiments.navigation.setup import RouteDriver, loop_route
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 TICK_S = 0.01
 
 

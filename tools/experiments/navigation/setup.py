@@ -14,12 +14,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from depthservo.estimation.heading import wrap
 from depthservo.hal.errors import ConfigError
-
-FloatArray = NDArray[np.float64]
+from depthservo.hal.types import FloatArray
 
 
 def loop_route(corners: FloatArray, start: FloatArray) -> list[FloatArray]:
