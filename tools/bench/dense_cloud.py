@@ -6,7 +6,8 @@ paper's range (|t| 5-15 cm, largest theta-u component 5-22 deg, 60 % of Z* in vi
 Kinect-model noise on every rendering. The same seeded starts run with the tuned law and with
 the paper's law, in parallel processes. Figures per law (``tuned_``, ``paper_``): the sweep's
 ``success_rate`` (ground truth < 3 mm and < 0.4 deg), ``false_converged``, median and p95 final
-errors, median iterations; 50 starts (``--quick``: 4 starts at 160x120, tuned law only).
+errors, median iterations; 50 starts (``--starts N``; ``--quick``: 4 starts at 160x120, tuned law
+only).
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ from depthservo.tools.experiments.dense_servo.cloud import CloudCheckParams, run
 from depthservo.tools.experiments.sweep import SUMMARY_FIELDS, run_parallel, sweep_summary
 
 
-def run(quick: bool = False) -> dict[str, object]:
+def run(quick: bool = False, starts: int | None = None) -> dict[str, object]:
     if not tum_available():
         raise ConfigError("DEPTHSERVO_TUM_DIR", "path", "TUM fr1/xyz not found (../shared/data/tum_fr1_xyz)")
-    starts = 4 if quick else 50
+    starts = starts if starts is not None else 4 if quick else 50
     size = {"width": 160, "height": 120} if quick else {}
     width, height = size.get("width", 320), size.get("height", 240)
     result: dict[str, object] = {"starts": starts, "resolution": f"{width}x{height}"}

@@ -16,6 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (for smoke tests)")
     p.add_argument("--minutes", type=float, default=None, help="duration of the soak benchmark (minutes)")
+    p.add_argument("--starts", type=int, default=None, help="starts of `bench dense-cloud` (default 50)")
     p.set_defaults(func=run)
 
 
@@ -23,7 +24,13 @@ def run(args: argparse.Namespace) -> int:
     bench = import_target(TARGETS[args.target])
     if args.minutes is not None and args.target != "soak":
         raise ConfigError("", "--minutes", "applies to `bench soak` only")
-    extra = {"minutes": args.minutes} if args.minutes is not None else {}
+    if args.starts is not None and args.target != "dense-cloud":
+        raise ConfigError("", "--starts", "applies to `bench dense-cloud` only")
+    if args.starts is not None and args.starts < 1:
+        raise ConfigError("", "--starts", f"need at least one start, got {args.starts}")
+    extra: dict[str, float | int] = {"minutes": args.minutes} if args.minutes is not None else {}
+    if args.starts is not None:
+        extra["starts"] = args.starts
     result: dict[str, object] = bench(quick=args.quick, **extra)
     for key, value in result.items():
         shown = f"{value:.4g}" if isinstance(value, float) else value
