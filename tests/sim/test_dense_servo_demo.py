@@ -184,3 +184,11 @@ def test_sweep_records_every_start_in_its_own_folder(tmp_path: Path) -> None:
     for seed in (4, 5):
         listed = (bags / f"seed_{seed}" / "depth.txt").read_text().splitlines()
         assert len([line for line in listed if not line.startswith("#")]) >= 5  # one frame a step
+
+
+def test_sweep_refuses_an_unwritable_recording_folder_before_it_starts(tmp_path: Path) -> None:
+    rig = str(REPO / "configs" / "viper650_kinect_dense.yaml")
+    proc = run_cli("sweep", rig, "--starts", "2", "--record", "/proc/forbidden/bags", "--quiet",
+                   "--out", str(tmp_path / "s"))
+    assert proc.returncode == 1 and "--record: cannot write there" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "s" / "sweep.json").exists()

@@ -63,5 +63,7 @@ def step_observers(
             progress = progress_display(_max_iterations(config))
             stack.callback(progress.close)
             observers.append(progress)
-        observers.extend(stack.enter_context(watch_observers(watch_from_args(args), experiment, config)))
+        watch = watch_from_args(args)
+        watch.check_paths()
+        observers.extend(stack.enter_context(watch_observers(watch, experiment, config)))
         yield observers

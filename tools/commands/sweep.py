@@ -113,6 +113,7 @@ def _sweep_watch(args: argparse.Namespace) -> Watch | None:
     """The viewer and recording flags for every start: each start its own Rerun recording (one live
     viewer shows them side by side), ``FILE_seed<N>.rrd`` and ``DIR/seed_<N>``."""
     watch = watch_from_args(args)
+    watch.check_paths()
     if watch.viewer or watch.viewer_save is not None:
         from depthservo.tools.viewer import load_rerun
 

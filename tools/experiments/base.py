@@ -68,15 +68,16 @@ def experiment_for(config: RigConfig, source: str = "<rig>") -> tuple[Experiment
     return exp_type(params), params
 
 
-def check_output_folder(out: Path) -> None:
-    """Create ``out`` and check it is writable before a long run (a typed error naming it)."""
+def check_output_folder(out: Path, flag: str = "--out") -> None:
+    """Create ``out`` and check it is writable before a long run (a typed error naming it and the
+    option ``flag`` that chose it)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
         probe.write_text("")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError(str(out), "--out", f"cannot write there: {exc.strerror or exc}") from None
+        raise ConfigError(str(out), flag, f"cannot write there: {exc.strerror or exc}") from None
 
 
 def jsonable(value: Any) -> Any:

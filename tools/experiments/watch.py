@@ -36,6 +36,16 @@ class Watch:
     def any(self) -> bool:
         return self.viewer or self.viewer_save is not None or self.record is not None
 
+    def check_paths(self) -> None:
+        """Fail before a long run, with the option named, when a file it asks for cannot be written
+        (the folders that will hold the .rrd and the recording must be writable)."""
+        from depthservo.tools.experiments.base import check_output_folder
+
+        if self.viewer_save is not None:
+            check_output_folder(self.viewer_save.parent, "--viewer-save")
+        if self.record is not None:
+            check_output_folder(self.record.parent, "--record")
+
     def for_start(self, seed: int) -> Watch:
         """The same watch with the files of one sweep start (suffix ``_seed<N>`` / ``seed_<N>``)."""
         save = self.viewer_save
